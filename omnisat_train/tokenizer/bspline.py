@@ -1,0 +1,107 @@
+"""Consistency encoding: any chunk length T -> a fixed number N of B-spline control points per DoF.
+
+Clamped uniform knots (the first/last knot repeated p+1 times, so the curve starts and ends at the first/last
+control point), basis evaluated with Cox-de Boor on normalized time ``linspace(0, 1, T)``, ridge least squares
+``(BᵀB + λI) c = Bᵀy`` solved once per (T, N, degree, λ) through a Cholesky factor. The solve is folded into a
+cached projection ``P = (BᵀB + λI)⁻¹ Bᵀ`` so fitting a batch is one matmul.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import torch
+
+
+def clamped_uniform_knots(num_ctrl: int, degree: int) -> np.ndarray:
+    """Knot vector of length ``num_ctrl + degree + 1`` on [0, 1]."""
+    if degree < 0:
+        raise ValueError(f"B-spline degree must be >= 0, got {degree}")
+    if num_ctrl < degree + 1:
+        raise ValueError(
+            f"a degree-{degree} B-spline needs at least {degree + 1} control points, got {num_ctrl}"
+        )
+    inner = np.linspace(0.0, 1.0, num_ctrl - degree + 1)
+    return np.concatenate([np.zeros(degree), inner, np.ones(degree)])
+
+
+@lru_cache(maxsize=256)
+def basis_matrix(num_steps: int, num_ctrl: int, degree: int) -> np.ndarray:
+    """``[T, N]`` float64 basis values at ``t = linspace(0, 1, T)`` (Cox-de Boor, last interval closed)."""
+    if num_steps < 1:
+        raise ValueError(f"need at least one time step, got {num_steps}")
+    knots = clamped_uniform_knots(num_ctrl, degree)
+    t = np.linspace(0.0, 1.0, num_steps)
+    # Degree 0: indicator of [k_i, k_{i+1}); the last non-empty interval also owns t = 1.
+    n_basis0 = len(knots) - 1
+    b = np.zeros((num_steps, n_basis0))
+    for i in range(n_basis0):
+        lo, hi = knots[i], knots[i + 1]
+        if hi > lo:
+            b[:, i] = (t >= lo) & (t < hi)
+    last = max(i for i in range(n_basis0) if knots[i + 1] > knots[i])
+    b[t >= 1.0, :] = 0.0
+    b[t >= 1.0, last] = 1.0
+    for p in range(1, degree + 1):
+        nb = np.zeros((num_steps, n_basis0 - p))
+        for i in range(n_basis0 - p):
+            d1 = knots[i + p] - knots[i]
+            d2 = knots[i + p + 1] - knots[i + 1]
+            left = (t - knots[i]) / d1 * b[:, i] if d1 > 0 else 0.0
+            right = (knots[i + p + 1] - t) / d2 * b[:, i + 1] if d2 > 0 else 0.0
+            nb[:, i] = left + right
+        b = nb
+    assert b.shape == (num_steps, num_ctrl), b.shape
+    return b
+
+
+@lru_cache(maxsize=256)
+def _projection(num_steps: int, num_ctrl: int, degree: int, ridge: float) -> np.ndarray:
+    """``[N, T]`` ridge projection via the Cholesky factor of ``BᵀB + λI`` (cached per key)."""
+    b = basis_matrix(num_steps, num_ctrl, degree)
+    gram = b.T @ b + ridge * np.eye(num_ctrl)
+    chol = np.linalg.cholesky(gram)  # raises LinAlgError if not positive definite (ridge=0 and T < N)
+    # Solve L Lᵀ X = Bᵀ by two triangular solves.
+    z = np.linalg.solve(chol, b.T)
+    return np.linalg.solve(chol.T, z)
+
+
+class BSpline:
+    """One spline family (N control points, degree p, ridge λ); batched over chunks and DoFs, CPU or GPU."""
+
+    def __init__(self, num_ctrl: int, degree: int, ridge: float = 1e-3) -> None:
+        clamped_uniform_knots(num_ctrl, degree)  # validates
+        if ridge < 0:
+            raise ValueError(f"ridge must be >= 0, got {ridge}")
+        self.num_ctrl, self.degree, self.ridge = int(num_ctrl), int(degree), float(ridge)
+        self._cache: dict[tuple, torch.Tensor] = {}
+
+    def __repr__(self) -> str:
+        return f"BSpline(num_ctrl={self.num_ctrl}, degree={self.degree}, ridge={self.ridge})"
+
+    def _get(self, kind: str, steps: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+        key = (kind, steps, device, dtype)
+        if key not in self._cache:
+            if kind == "P":
+                if self.ridge == 0 and steps < self.num_ctrl:
+                    raise ValueError(f"T={steps} < N={self.num_ctrl} control points needs ridge > 0")
+                m = _projection(steps, self.num_ctrl, self.degree, self.ridge)
+            else:
+                m = basis_matrix(steps, self.num_ctrl, self.degree)
+            self._cache[key] = torch.as_tensor(m, dtype=dtype, device=device)
+        return self._cache[key]
+
+    def fit(self, y: torch.Tensor) -> torch.Tensor:
+        """``[B, T, D]`` trajectories -> ``[B, D, N]`` control points."""
+        if y.ndim != 3 or y.shape[1] < 2:
+            raise ValueError(f"BSpline.fit expects [B, T>=2, D], got {tuple(y.shape)}")
+        proj = self._get("P", y.shape[1], y.device, y.dtype)
+        return torch.einsum("nt,btd->bdn", proj, y)
+
+    def evaluate(self, ctrl: torch.Tensor, horizon: int) -> torch.Tensor:
+        """``[B, D, N]`` control points -> ``[B, horizon, D]`` trajectories (any horizon >= 1)."""
+        if ctrl.ndim != 3 or ctrl.shape[-1] != self.num_ctrl:
+            raise ValueError(f"BSpline.evaluate expects [B, D, {self.num_ctrl}], got {tuple(ctrl.shape)}")
+        basis = self._get("B", int(horizon), ctrl.device, ctrl.dtype)
+        return torch.einsum("tn,bdn->btd", basis, ctrl)
