@@ -1,0 +1,122 @@
+"""Lossless BPE over integer symbol streams, with Hugging Face ``tokenizers``.
+
+Each base symbol (a code of some group, see :mod:`omnisat_train.tokenizer.omnisat`) becomes one private-use Unicode
+character; a plain ``models.BPE`` is trained with no normalizer and no pre-tokenizer, every base character in the
+initial alphabet. That avoids what FAST's byte-level setup does: UTF-8 splitting of multi-byte symbols, regex word
+splits, and silent drops of symbols unseen in training. Decoding is a table lookup (vectorized in numpy).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+from tokenizers import Tokenizer, models, trainers
+
+_PUA_BMP, _PUA_BMP_SIZE, _PUA_SUPP = 0xE000, 6400, 0xF0000
+
+
+def _char_base(alphabet_size: int) -> int:
+    return _PUA_BMP if alphabet_size <= _PUA_BMP_SIZE else _PUA_SUPP
+
+
+def symbols_to_strings(symbols: np.ndarray, alphabet_size: int) -> list[str]:
+    """``[B, S]`` int symbols -> B strings of S characters (no Python loop over characters)."""
+    arr = np.ascontiguousarray(symbols.astype(np.uint32) + _char_base(alphabet_size))
+    return arr.view(f"<U{arr.shape[1]}").ravel().tolist() if arr.shape[1] else [""] * len(arr)
+
+
+class CodeBPE:
+    """BPE tokenizer over symbols ``0 .. alphabet_size-1``; ids are ``0 .. vocab_size-1``."""
+
+    def __init__(self, tokenizer: Tokenizer, alphabet_size: int) -> None:
+        self.tokenizer = tokenizer
+        self.alphabet_size = alphabet_size
+        base = _char_base(alphabet_size)
+        vocab = tokenizer.get_vocab()
+        self.vocab_size = len(vocab)
+        table: list[list[int]] = [[] for _ in range(self.vocab_size)]
+        for tok, i in vocab.items():
+            table[i] = [ord(ch) - base for ch in tok]
+        if any(not t for t in table) or any(not 0 <= s < alphabet_size for t in table for s in t):
+            raise ValueError(
+                "CodeBPE: vocabulary holds tokens outside the symbol alphabet (corrupt tokenizer file?)"
+            )
+        present = {t[0] for t in table if len(t) == 1}
+        if len(present) != alphabet_size:
+            raise ValueError(
+                f"CodeBPE: {alphabet_size - len(present)} base symbols missing from the vocabulary; encoding would be lossy"
+            )
+        self.token_lengths = np.array([len(t) for t in table], dtype=np.int64)
+        self.max_token_length = int(self.token_lengths.max())
+        self.token_table = np.full((self.vocab_size, self.max_token_length), -1, dtype=np.int64)
+        for i, t in enumerate(table):
+            self.token_table[i, : len(t)] = t
+
+    # -- construction ---------------------------------------------------------------------------------------
+    @classmethod
+    def train(
+        cls,
+        streams: Iterable[np.ndarray],
+        alphabet_size: int,
+        vocab_size: int | None,
+        min_frequency: int = 2,
+    ) -> CodeBPE:
+        """Learn merges on symbol streams. ``vocab_size=None`` means no merges (ids == symbols)."""
+        if vocab_size is not None and vocab_size < alphabet_size:
+            raise ValueError(
+                f"BPE vocab_size={vocab_size} is smaller than the base alphabet ({alphabet_size} symbols); "
+                "raise the vocab or use fewer base symbols (e.g. symbol_map='group')"
+            )
+        base = _char_base(alphabet_size)
+        alphabet = [chr(base + i) for i in range(alphabet_size)]
+        if vocab_size is None or vocab_size == alphabet_size:
+            return cls(
+                Tokenizer(models.BPE(vocab={c: i for i, c in enumerate(alphabet)}, merges=[])), alphabet_size
+            )
+        tok = Tokenizer(models.BPE())
+        trainer = trainers.BpeTrainer(
+            vocab_size=vocab_size,
+            min_frequency=min_frequency,
+            show_progress=False,
+            special_tokens=[],
+            initial_alphabet=alphabet,
+            limit_alphabet=alphabet_size,
+        )
+        strings = (s for block in streams for s in symbols_to_strings(np.atleast_2d(block), alphabet_size))
+        tok.train_from_iterator(strings, trainer=trainer)
+        return cls(tok, alphabet_size)
+
+    def to_str(self) -> str:
+        return self.tokenizer.to_str()
+
+    @classmethod
+    def from_str(cls, s: str, alphabet_size: int) -> CodeBPE:
+        return cls(Tokenizer.from_str(s), alphabet_size)
+
+    # -- encode / decode ------------------------------------------------------------------------------------
+    def encode(self, symbols: np.ndarray) -> list[list[int]]:
+        """``[B, S]`` symbols -> ids per row. Checks losslessness (total symbol count per row)."""
+        strings = symbols_to_strings(symbols, self.alphabet_size)
+        encodings = self.tokenizer.encode_batch_fast(strings, add_special_tokens=False)
+        ids = [e.ids for e in encodings]
+        lengths = np.array([self.token_lengths[i].sum() if i else 0 for i in ids])
+        if (
+            lengths != symbols.shape[1]
+        ).any():  # cannot happen with a full base alphabet; never silent anyway
+            bad = int(np.argmax(lengths != symbols.shape[1]))
+            raise RuntimeError(f"BPE encode lost symbols in row {bad}: {lengths[bad]} != {symbols.shape[1]}")
+        return ids
+
+    def decode(self, ids: Sequence[Sequence[int]]) -> tuple[list[np.ndarray], np.ndarray]:
+        """Ids per row -> (symbol arrays per row, per-row count of out-of-range ids that were dropped)."""
+        counts = np.fromiter((len(r) for r in ids), dtype=np.int64, count=len(ids))
+        flat = np.fromiter((int(i) for r in ids for i in r), dtype=np.int64, count=int(counts.sum()))
+        bad = (flat < 0) | (flat >= self.vocab_size)
+        row_of = np.repeat(np.arange(len(ids)), counts)
+        n_bad = np.bincount(row_of[bad], minlength=len(ids))
+        flat, row_of = flat[~bad], row_of[~bad]
+        sym_len = self.token_lengths[flat]
+        symbols = self.token_table[flat][np.arange(self.max_token_length)[None] < sym_len[:, None]]
+        per_row = np.bincount(row_of, weights=sym_len, minlength=len(ids)).astype(np.int64)
+        return np.split(symbols, np.cumsum(per_row)[:-1]), n_bad

@@ -1,0 +1,175 @@
+"""OmniSAT tokenizer configuration (frozen dataclasses; every field documented) and named presets."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+
+@dataclass(frozen=True)
+class GroupConfig:
+    """Spline and codebook settings of one part group (shared by every embodiment that has the group)."""
+
+    codebook_size: int = 256
+    """Codes per residual level."""
+    degree: int = 3
+    """B-spline degree (0 = piecewise constant, the paper's gripper setting)."""
+    num_ctrl: int | None = None
+    """Control points per DoF; None takes :attr:`OmniSATConfig.num_ctrl`."""
+
+
+def _default_groups() -> dict[str, GroupConfig]:
+    return {
+        "position": GroupConfig(codebook_size=256, degree=3),
+        "rotation": GroupConfig(codebook_size=256, degree=3),
+        "gripper": GroupConfig(codebook_size=64, degree=0),
+    }
+
+
+@dataclass(frozen=True)
+class OmniSATConfig:
+    """Everything that determines an OmniSAT tokenizer and how it is fitted."""
+
+    # --- consistency encoding ---
+    num_ctrl: int = 8
+    """B-spline control points N per DoF (the codeword dimension)."""
+    ridge: float = 1e-3
+    """Ridge λ of the least-squares spline fit."""
+    groups: dict[str, GroupConfig] = field(default_factory=_default_groups)
+    """Per-group settings; groups not listed use :attr:`default_group`."""
+    default_group: GroupConfig = GroupConfig()
+    """Settings for groups not in :attr:`groups` (e.g. ``fingers``)."""
+
+    # --- residual VQ ---
+    num_levels: int = 8
+    """Residual levels L per group."""
+    encoder: Literal["identity", "mlp"] = "identity"
+    """``identity`` quantizes control points directly; ``mlp`` learns a residual MLP encoder/decoder per group
+    (the paper's RVQ-VAE)."""
+    encoder_hidden: int = 128
+    """Hidden width of the ``mlp`` encoder/decoder."""
+    ema_decay: float = 0.99
+    """EMA decay of the codebook updates."""
+    commitment_weight: float = 1.0
+    """λ1 of L_com."""
+    drop_weight: float = 0.2
+    """λ2 of L_drop (reconstruction through the layer-dropout path)."""
+    layer_dropout: float = 0.1
+    """Probability that a level is skipped (independently per level and item) during training."""
+    dead_code_threshold: float = 1.0
+    """A code whose EMA usage per batch falls below this restarts at a random residual of the batch."""
+    kmeans_init_chunks: int = 16384
+    """Chunks sampled for the residual k-means codebook initialization."""
+    kmeans_iters: int = 20
+    """Lloyd iterations per level of the k-means init."""
+
+    # --- token stream ---
+    order: Literal["dof_major", "level_major"] = "dof_major"
+    """``dof_major``: every level of one DoF, then the next DoF (groups in order: the paper's [q_pos, q_rot,
+    q_grip]); ``level_major``: level 1 of every DoF, then level 2, ... (a truncated stream decodes coarsely)."""
+    symbol_map: Literal["group", "group_level"] = "group"
+    """How codes map to BPE base symbols: one alphabet per group shared by its levels, or one per (group, level)."""
+    bpe_vocab_size: int | None = 2048
+    """BPE vocabulary (base alphabet included); None disables BPE (ids are the base symbols)."""
+    bpe_min_frequency: int = 2
+    """Minimum pair frequency for a BPE merge."""
+    bpe_train_chunks: int = 50_000
+    """Chunks whose code streams train the BPE merges."""
+
+    # --- fitting ---
+    chunk_len: int = 30
+    """Steps per chunk (T) during fitting; encode/decode accept any T >= 2."""
+    extra_chunk_lens: tuple[int, ...] = ()
+    """Further chunk lengths sampled during fitting (consistency across horizons)."""
+    steps: int = 1000
+    """Optimizer/EMA steps (ignored when :attr:`epochs` is set)."""
+    epochs: float | None = None
+    """Train for this many passes over all stride-1 windows instead of :attr:`steps`."""
+    batch_size: int = 8192
+    """Chunks per step (over all embodiments)."""
+    lr: float = 2e-4
+    """AdamW learning rate (learned encoder only)."""
+    betas: tuple[float, float] = (0.9, 0.95)
+    """AdamW betas."""
+    weight_decay: float = 0.1
+    """AdamW weight decay."""
+    val_fraction: float = 0.1
+    """Fraction of episodes (per embodiment) held out for the fit report."""
+    seed: int = 0
+    """Seed of every random choice in fitting: same data + config + seed -> identical tokenizer."""
+    device: str = "cpu"
+    """Device for fitting (``cuda`` where available); inference follows the tensors."""
+
+    def group(self, name: str) -> GroupConfig:
+        g = self.groups.get(name, self.default_group)
+        return dataclasses.replace(g, num_ctrl=g.num_ctrl or self.num_ctrl)
+
+    def __post_init__(self) -> None:
+        if self.num_levels < 1:
+            raise ValueError(f"num_levels must be >= 1, got {self.num_levels}")
+        if self.order not in ("dof_major", "level_major"):
+            raise ValueError(f"order must be 'dof_major' or 'level_major', got {self.order!r}")
+        if self.symbol_map not in ("group", "group_level"):
+            raise ValueError(f"symbol_map must be 'group' or 'group_level', got {self.symbol_map!r}")
+        if self.encoder not in ("identity", "mlp"):
+            raise ValueError(f"encoder must be 'identity' or 'mlp', got {self.encoder!r}")
+        if not 0 <= self.layer_dropout < 1:
+            raise ValueError(f"layer_dropout must be in [0, 1), got {self.layer_dropout}")
+        if self.chunk_len < 2 or any(t < 2 for t in self.extra_chunk_lens):
+            raise ValueError("chunk lengths must be >= 2")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> OmniSATConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"OmniSATConfig: unknown fields {sorted(unknown)}")
+        d = dict(d)
+        if "groups" in d:
+            d["groups"] = {k: GroupConfig(**v) for k, v in d["groups"].items()}
+        if "default_group" in d:
+            d["default_group"] = GroupConfig(**d["default_group"])
+        for k in ("betas", "extra_chunk_lens"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+#: Named presets. ``paper`` is the paper's configuration applied literally; ``default`` is what
+#: :class:`OmniSATConfig` gives (chosen from benchmarks/results/tokenizers.json, see docs/tokenizer.md).
+PRESETS: dict[str, OmniSATConfig] = {
+    "default": OmniSATConfig(),
+    "paper": OmniSATConfig(
+        num_ctrl=8,
+        groups={
+            "position": GroupConfig(256, 3),
+            "rotation": GroupConfig(256, 3),
+            "gripper": GroupConfig(64, 0),
+        },
+        num_levels=8,
+        encoder="mlp",
+        order="dof_major",
+        bpe_vocab_size=2048,
+    ),
+    # Small and fast: tests, CPU smoke runs.
+    "tiny": OmniSATConfig(
+        num_ctrl=6,
+        num_levels=4,
+        steps=30,
+        batch_size=1024,
+        kmeans_init_chunks=2048,
+        kmeans_iters=8,
+        bpe_vocab_size=1024,
+        bpe_train_chunks=4000,
+    ),
+}
+
+
+def preset(name: str, **overrides: Any) -> OmniSATConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown OmniSAT preset {name!r}; known: {sorted(PRESETS)}")
+    return dataclasses.replace(PRESETS[name], **overrides)

@@ -1,0 +1,533 @@
+"""The OmniSAT action tokenizer: normalize -> B-spline control points -> part-group residual VQ -> BPE.
+
+>>> tok = OmniSATTokenizer.fit(episodes, ActionLayout.single_arm(7), OmniSATConfig(), embodiment="panda")
+>>> ids = tok.encode(chunks, embodiment="panda")           # list[list[int]], ids in [0, tok.vocab_size)
+>>> actions = tok.decode(ids, horizon=30, embodiment="panda")   # [B, 30, 7] in original units
+>>> tok.save_pretrained("omnisat-panda"); OmniSATTokenizer.from_pretrained("omnisat-panda")
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from .base import ChunkInput, DecodeResult, TokenizerInputError, as_chunk_list
+from .bpe import CodeBPE
+from .bspline import BSpline
+from .config import OmniSATConfig
+from .layout import ActionLayout
+from .normalize import NormStats
+from .rvq import ResidualVQ
+
+FORMAT_VERSION = 1
+_FILES = ("tokenizer_config.json", "norm_stats.json", "codebooks.safetensors", "bpe.json")
+
+
+@dataclass
+class EmbodimentData:
+    """One named dataset for fitting: episodes ``[T_i, D]`` (list or iterable) in original units + its layout."""
+
+    name: str
+    episodes: Iterable[np.ndarray]
+    layout: ActionLayout
+
+
+class ResidualMLP(nn.Module):
+    """``x + f(x)`` with the last layer zero-initialized, so training starts from the identity."""
+
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+        nn.init.zeros_(self.net[2].weight)
+        nn.init.zeros_(self.net[2].bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.net(x)
+
+
+class _Stream:
+    """Where every base symbol of one embodiment's code stream comes from: (group, DoF, level) and its range."""
+
+    def __init__(self, layout: ActionLayout, tok: OmniSATTokenizer) -> None:
+        cfg = tok.config
+        entries = []  # (group, position of the DoF within the group, level)
+        for g, dims in layout.groups.items():
+            for j in range(len(dims)):
+                for lvl in range(cfg.num_levels):
+                    entries.append((g, j, lvl))
+        if cfg.order == "level_major":
+            entries.sort(key=lambda e: e[2])  # stable: within a level, DoFs keep group order
+        self.entries = entries
+        self.length = len(entries)
+        self.lo = np.array([tok.symbol_offset(g, lvl) for g, _, lvl in entries], dtype=np.int64)
+        self.hi = self.lo + np.array(
+            [tok.config.group(g).codebook_size for g, _, _ in entries], dtype=np.int64
+        )
+        # For each group, the stream positions of its codes as a [|g|, L] index matrix.
+        self.index = {}
+        for g, dims in layout.groups.items():
+            m = np.zeros((len(dims), cfg.num_levels), dtype=np.int64)
+            for pos, (gg, j, lvl) in enumerate(entries):
+                if gg == g:
+                    m[j, lvl] = pos
+            self.index[g] = m
+
+
+class OmniSATTokenizer:
+    """Encode action chunks of any length to compact token ids and back. See the module docstring."""
+
+    def __init__(
+        self,
+        config: OmniSATConfig,
+        layouts: dict[str, ActionLayout],
+        stats: dict[str, NormStats],
+        bpe: CodeBPE | None = None,
+        fit_report: dict[str, Any] | None = None,
+    ) -> None:
+        if set(layouts) != set(stats):
+            raise ValueError(
+                f"layouts {sorted(layouts)} and norm stats {sorted(stats)} name different embodiments"
+            )
+        for name, lay in layouts.items():
+            if stats[name].dim != lay.dim:
+                raise ValueError(
+                    f"embodiment {name!r}: layout has D={lay.dim}, norm stats D={stats[name].dim}"
+                )
+        self.config = config
+        self.layouts = dict(layouts)
+        self.stats = dict(stats)
+        self.group_names = sorted({g for lay in layouts.values() for g in lay.groups}, key=_group_sort_key)
+        self.splines = {}
+        quantizers, encoders, decoders = {}, {}, {}
+        for g in self.group_names:
+            gc = config.group(g)
+            self.splines[g] = BSpline(gc.num_ctrl, gc.degree, config.ridge)
+            quantizers[g] = ResidualVQ(
+                gc.num_ctrl,
+                gc.codebook_size,
+                config.num_levels,
+                decay=config.ema_decay,
+                dead_code_threshold=config.dead_code_threshold,
+                layer_dropout=config.layer_dropout,
+            )
+            make = (
+                (lambda n: ResidualMLP(n, config.encoder_hidden))
+                if config.encoder == "mlp"
+                else (lambda n: nn.Identity())
+            )
+            encoders[g], decoders[g] = make(gc.num_ctrl), make(gc.num_ctrl)
+        self.quantizers = nn.ModuleDict(quantizers)
+        self.encoders = nn.ModuleDict(encoders)
+        self.decoders = nn.ModuleDict(decoders)
+        self.modules = nn.ModuleDict(
+            {"quantizers": self.quantizers, "encoders": self.encoders, "decoders": self.decoders}
+        )
+        self.modules.eval()
+        # Base-symbol alphabet: per group (shared by levels) or per (group, level).
+        self._offsets: dict[tuple[str, int], int] = {}
+        off = 0
+        for g in self.group_names:
+            size = config.group(g).codebook_size
+            for lvl in range(config.num_levels):
+                self._offsets[(g, lvl)] = off
+                if config.symbol_map == "group_level":
+                    off += size
+            if config.symbol_map == "group":
+                off += size
+        self.alphabet_size = off
+        self._streams = {name: _Stream(lay, self) for name, lay in layouts.items()}
+        self.bpe = bpe
+        self.fit_report = fit_report or {}
+        self._hash: str | None = None
+
+    # -- basic properties -----------------------------------------------------------------------------------
+    def symbol_offset(self, group: str, level: int) -> int:
+        return self._offsets[(group, level)]
+
+    @property
+    def embodiments(self) -> list[str]:
+        return sorted(self.layouts)
+
+    @property
+    def vocab_size(self) -> int:
+        self._require_bpe()
+        return self.bpe.vocab_size
+
+    def codes_per_chunk(self, embodiment: str | None = None) -> int:
+        """Base symbols (RVQ codes) per chunk before BPE: coded DoFs × levels."""
+        return self._streams[self._embodiment(embodiment)].length
+
+    def layout(self, embodiment: str | None = None) -> ActionLayout:
+        return self.layouts[self._embodiment(embodiment)]
+
+    def _embodiment(self, embodiment: str | None) -> str:
+        if embodiment is None:
+            if len(self.layouts) != 1:
+                raise ValueError(
+                    f"this tokenizer knows several embodiments {self.embodiments}; pass embodiment="
+                )
+            return next(iter(self.layouts))
+        if embodiment not in self.layouts:
+            raise ValueError(f"unknown embodiment {embodiment!r}; this tokenizer knows {self.embodiments}")
+        return embodiment
+
+    def _require_bpe(self) -> None:
+        if self.bpe is None:
+            raise RuntimeError("this tokenizer has no BPE model yet (fit() trains it)")
+
+    def to(self, device: str | torch.device) -> OmniSATTokenizer:
+        self.modules.to(device)
+        return self
+
+    @property
+    def device(self) -> torch.device:
+        return self.quantizers[self.group_names[0]].codebooks.device
+
+    # -- the pipeline, stage by stage -----------------------------------------------------------------------
+    def _normalized_batches(
+        self, chunks: ChunkInput, embodiment: str
+    ) -> list[tuple[np.ndarray, torch.Tensor]]:
+        """Validate, normalize and group chunks by length: [(row indices, [b, T, D] tensor)]."""
+        lay, st = self.layouts[embodiment], self.stats[embodiment]
+        items = as_chunk_list(chunks, lay.dim)
+        by_len: dict[int, list[int]] = {}
+        for i, c in enumerate(items):
+            by_len.setdefault(len(c), []).append(i)
+        out = []
+        for _, rows in sorted(by_len.items()):
+            x = np.stack([items[i] for i in rows])
+            out.append((np.array(rows), torch.from_numpy(st.normalize(x)).to(self.device)))
+        return out
+
+    def control_points(self, x_norm: torch.Tensor, embodiment: str) -> dict[str, torch.Tensor]:
+        """Normalized ``[B, T, D]`` -> per group ``[B, |g|, N]`` control points (the consistency encoding)."""
+        lay = self.layouts[embodiment]
+        return {g: self.splines[g].fit(x_norm[:, :, list(dims)]) for g, dims in lay.groups.items()}
+
+    @torch.no_grad()
+    def _codes(self, x_norm: torch.Tensor, embodiment: str) -> np.ndarray:
+        """Normalized ``[B, T, D]`` -> stream-ordered codes ``[B, S]`` (group-local code indices)."""
+        stream = self._streams[embodiment]
+        out = np.zeros((len(x_norm), stream.length), dtype=np.int64)
+        for g, ctrl in self.control_points(x_norm, embodiment).items():
+            b, n_dof, n_ctrl = ctrl.shape
+            z = self.encoders[g](ctrl.reshape(b * n_dof, n_ctrl))
+            codes = self.quantizers[g].encode(z).reshape(b, n_dof, -1).cpu().numpy()
+            out[np.arange(b)[:, None, None], stream.index[g][None]] = codes
+        return out
+
+    @torch.no_grad()
+    def _reconstruct(self, codes: np.ndarray, embodiment: str, horizon: int) -> torch.Tensor:
+        """Stream-ordered codes ``[B, S]`` (-1 = missing) -> normalized ``[B, horizon, D]``."""
+        lay, stream = self.layouts[embodiment], self._streams[embodiment]
+        b = len(codes)
+        x = torch.zeros(b, horizon, lay.dim, device=self.device)
+        codes_t = torch.from_numpy(codes).to(self.device)
+        for g, dims in lay.groups.items():
+            c = codes_t[:, torch.from_numpy(stream.index[g]).to(self.device)]  # [B, |g|, L]
+            z = self.quantizers[g].decode(c.reshape(b * len(dims), -1))
+            ctrl = self.decoders[g](z).reshape(b, len(dims), -1)
+            x[:, :, list(dims)] = self.splines[g].evaluate(ctrl, horizon)
+        return x
+
+    # -- public encode / decode -----------------------------------------------------------------------------
+    def encode_codes(self, chunks: ChunkInput, embodiment: str | None = None) -> np.ndarray:
+        """Chunks -> RVQ codes before BPE, ``[B, S]`` in stream order (group-local indices)."""
+        emb = self._embodiment(embodiment)
+        parts = self._normalized_batches(chunks, emb)
+        out = np.zeros((sum(len(r) for r, _ in parts), self._streams[emb].length), dtype=np.int64)
+        for rows, x in parts:
+            out[rows] = self._codes(x, emb)
+        return out
+
+    def codes_to_symbols(self, codes: np.ndarray, embodiment: str | None = None) -> np.ndarray:
+        return codes + self._streams[self._embodiment(embodiment)].lo[None]
+
+    def encode(self, chunks: ChunkInput, embodiment: str | None = None) -> list[list[int]]:
+        """Chunks ``[B, T, D]`` (or a list of ``[T_i, D]``, any T >= 2) in original units -> token ids per chunk."""
+        self._require_bpe()
+        emb = self._embodiment(embodiment)
+        return self.bpe.encode(self.codes_to_symbols(self.encode_codes(chunks, emb), emb))
+
+    def decode(
+        self,
+        ids: Sequence[Sequence[int]],
+        horizon: int,
+        embodiment: str | None = None,
+        strict: bool = True,
+    ) -> np.ndarray | DecodeResult:
+        """Token ids per chunk -> ``[B, horizon, D]`` actions in original units.
+
+        ``strict=True`` raises ``ValueError`` on any malformed sequence (out-of-range id, wrong code count, a code
+        in the wrong position). ``strict=False`` returns a :class:`DecodeResult`: missing codes decode coarsely
+        (their levels contribute nothing), extra codes are dropped, and each repaired chunk is flagged.
+        """
+        self._require_bpe()
+        emb = self._embodiment(embodiment)
+        if isinstance(ids, np.ndarray | torch.Tensor):
+            ids = ids.tolist()
+        if int(horizon) < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        if len(ids) == 0:
+            raise TokenizerInputError("decode: empty input (no id sequences)")
+        codes, repairs = self._symbols_to_codes(ids, emb)
+        if strict and any(repairs):
+            i = next(i for i, r in enumerate(repairs) if r)
+            raise ValueError(
+                f"decode: chunk {i} is malformed: {repairs[i]} (use strict=False for a repaired decode)"
+            )
+        x = self._reconstruct(codes, emb, int(horizon))
+        actions = self.stats[emb].denormalize(x.cpu().numpy()).astype(np.float32)
+        if strict:
+            return actions
+        return DecodeResult(actions=actions, valid=np.array([not r for r in repairs]), repairs=repairs)
+
+    def _symbols_to_codes(self, ids: Sequence[Sequence[int]], emb: str) -> tuple[np.ndarray, list[str]]:
+        stream = self._streams[emb]
+        symbol_rows, n_bad = self.bpe.decode(ids)
+        codes = np.full((len(ids), stream.length), -1, dtype=np.int64)
+        repairs = [""] * len(ids)
+        lengths = np.array([len(s) for s in symbol_rows])
+        ok_len = (lengths == stream.length) & (n_bad == 0)
+        if ok_len.any():  # fast path: well-formed lengths, check every symbol's range at once
+            rows = np.flatnonzero(ok_len)
+            sym = np.stack([symbol_rows[i] for i in rows])
+            in_range = (sym >= stream.lo) & (sym < stream.hi)
+            codes[rows] = np.where(in_range, sym - stream.lo, -1)
+            n_wrong = (~in_range).sum(1)
+            for i, n in zip(rows[n_wrong > 0], n_wrong[n_wrong > 0], strict=True):
+                repairs[i] = f"{int(n)} codes of the wrong group/level dropped"
+        for i in np.flatnonzero(~ok_len):
+            notes = []
+            if n_bad[i]:
+                notes.append(f"{int(n_bad[i])} out-of-range ids dropped")
+            sym = symbol_rows[i][: stream.length]
+            if lengths[i] > stream.length:
+                notes.append(f"{lengths[i] - stream.length} extra codes dropped")
+            elif lengths[i] < stream.length:
+                notes.append(f"{stream.length - lengths[i]} of {stream.length} codes missing, decoded coarse")
+            lo, hi = stream.lo[: len(sym)], stream.hi[: len(sym)]
+            in_range = (sym >= lo) & (sym < hi)
+            if not in_range.all():
+                notes.append(f"{int((~in_range).sum())} codes of the wrong group/level dropped")
+            codes[i, : len(sym)] = np.where(in_range, sym - lo, -1)
+            repairs[i] = "; ".join(notes) or "repaired"
+        return codes, repairs
+
+    # -- measurement ----------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def spline_roundtrip(
+        self, chunks: ChunkInput, embodiment: str | None = None, horizon: int | None = None
+    ) -> list[np.ndarray]:
+        """Fit + evaluate the splines only (no quantization): isolates the consistency-encoding error."""
+        emb = self._embodiment(embodiment)
+        lay = self.layouts[emb]
+        items = as_chunk_list(chunks, lay.dim)
+        out: list[np.ndarray] = [None] * len(items)  # type: ignore[list-item]
+        for rows, x in self._normalized_batches(items, emb):
+            h = horizon or x.shape[1]
+            y = torch.zeros(len(x), h, lay.dim, device=x.device)
+            for g, ctrl in self.control_points(x, emb).items():
+                y[:, :, list(lay.groups[g])] = self.splines[g].evaluate(ctrl, h)
+            y = self.stats[emb].denormalize(y.cpu().numpy())
+            for r, yy in zip(rows, y, strict=True):
+                out[r] = yy.astype(np.float32)
+        return out
+
+    def evaluate(self, chunks: ChunkInput, embodiment: str | None = None) -> dict[str, Any]:
+        """Reconstruction and length metrics on chunks (same T within the call is not required)."""
+        emb = self._embodiment(embodiment)
+        lay, st = self.layouts[emb], self.stats[emb]
+        items = as_chunk_list(chunks, lay.dim)
+        ids = self.encode(items, emb)
+        rec, fit, lengths = [], [], np.array([len(i) for i in ids])
+        by_len: dict[int, list[int]] = {}
+        for i, c in enumerate(items):
+            by_len.setdefault(len(c), []).append(i)
+        for t, rows in by_len.items():
+            rec.extend(zip(rows, self.decode([ids[r] for r in rows], t, emb), strict=True))
+        rec = [r for _, r in sorted(rec, key=lambda p: p[0])]
+        fit = self.spline_roundtrip(items, emb)
+        x = np.concatenate(items)
+        xr, xf = np.concatenate(rec), np.concatenate(fit)
+        xn, xrn, xfn = (np.asarray(st.normalize(a)) for a in (x, xr, xf))
+        coded = list(lay.coded_dims)
+        err_n = np.abs(xrn - xn)[:, coded]
+        steps = sum(len(c) for c in items)
+        out = {
+            "embodiment": emb,
+            "chunks": len(items),
+            "codes_per_chunk": self.codes_per_chunk(emb),
+            "tokens_mean": float(lengths.mean()),
+            "tokens_p99": float(np.percentile(lengths, 99)),
+            "tokens_max": int(lengths.max()),
+            "values_per_token": float(steps * len(coded) / lengths.sum()),
+            "steps_per_token": float(steps / lengths.sum()),
+            "mae_norm": float(err_n.mean()),
+            "mae_orig": float(np.abs(xr - x)[:, coded].mean()),
+            "max_err_norm": float(err_n.max()),
+            "fit_mae_norm": float(np.abs(xfn - xn)[:, coded].mean()),
+            "outside_fraction": float((np.abs(xn[:, coded]) > 1).mean()),
+            "group_mae_norm": {g: float(np.abs(xrn - xn)[:, list(d)].mean()) for g, d in lay.groups.items()},
+            "group_mae_orig": {g: float(np.abs(xr - x)[:, list(d)].mean()) for g, d in lay.groups.items()},
+        }
+        out["quant_mae_norm"] = out["mae_norm"] - out["fit_mae_norm"]
+        return out
+
+    def codebook_usage(
+        self, chunks: ChunkInput, embodiment: str | None = None
+    ) -> dict[str, list[dict[str, float]]]:
+        """Per group and level: fraction of codes used and perplexity on these chunks."""
+        emb = self._embodiment(embodiment)
+        codes = self.encode_codes(chunks, emb)
+        stream = self._streams[emb]
+        return {
+            g: self.quantizers[g].usage(
+                torch.from_numpy(codes[:, stream.index[g]].reshape(-1, self.config.num_levels))
+            )
+            for g in self.layouts[emb].groups
+        }
+
+    def inspect(self) -> dict[str, Any]:
+        """A json-able summary: config, embodiments, norm stats, stream lengths, vocab, the fit report."""
+        return {
+            "format_version": FORMAT_VERSION,
+            "content_hash": self.content_hash if self.bpe else None,
+            "vocab_size": self.bpe.vocab_size if self.bpe else None,
+            "alphabet_size": self.alphabet_size,
+            "groups": self.group_names,
+            "embodiments": {
+                n: {
+                    "layout": self.layouts[n].to_dict(),
+                    "codes_per_chunk": self.codes_per_chunk(n),
+                    "norm_stats": self.stats[n].to_dict(),
+                }
+                for n in self.embodiments
+            },
+            "config": self.config.to_dict(),
+            "fit_report": self.fit_report,
+        }
+
+    # -- fitting (implementation in train.py) ---------------------------------------------------------------
+    @classmethod
+    def fit(
+        cls,
+        episodes: Iterable[np.ndarray] | Sequence[EmbodimentData],
+        layout: ActionLayout | None = None,
+        config: OmniSATConfig | None = None,
+        embodiment: str = "default",
+        progress: bool = True,
+    ) -> OmniSATTokenizer:
+        """Fit on one dataset (``episodes`` + ``layout``) or on several (a list of :class:`EmbodimentData`).
+
+        Several datasets learn shared group codebooks (one token space), each with its own normalization.
+        """
+        from .train import fit_tokenizer
+
+        if layout is not None:
+            datasets = [EmbodimentData(embodiment, episodes, layout)]
+        else:
+            datasets = list(episodes)
+            if not datasets or not all(isinstance(d, EmbodimentData) for d in datasets):
+                raise ValueError("fit: pass episodes with a layout, or a non-empty list of EmbodimentData")
+        return fit_tokenizer(datasets, config or OmniSATConfig(), progress=progress)
+
+    # -- persistence ----------------------------------------------------------------------------------------
+    def _tensors(self) -> dict[str, torch.Tensor]:
+        sd = self.modules.state_dict()
+        return {k: v.detach().cpu().contiguous() for k, v in sorted(sd.items())}
+
+    def _config_dict(self) -> dict[str, Any]:
+        return {
+            "format_version": FORMAT_VERSION,
+            "tokenizer_class": "OmniSATTokenizer",
+            "config": self.config.to_dict(),
+            "layouts": {n: self.layouts[n].to_dict() for n in self.embodiments},
+        }
+
+    @property
+    def content_hash(self) -> str:
+        """sha256 over config, layouts, norm stats, every tensor and the BPE model (not the fit report)."""
+        if self._hash is None:
+            self._require_bpe()
+            h = hashlib.sha256()
+            h.update(json.dumps(self._config_dict(), sort_keys=True).encode())
+            h.update(
+                json.dumps({n: self.stats[n].to_dict() for n in self.embodiments}, sort_keys=True).encode()
+            )
+            for k, v in self._tensors().items():
+                h.update(k.encode())
+                h.update(v.numpy().tobytes())
+            h.update(self.bpe.to_str().encode())
+            self._hash = h.hexdigest()
+        return self._hash
+
+    def save_pretrained(self, path: str | os.PathLike) -> None:
+        """Write the tokenizer directory atomically (temp dir + rename): json + safetensors, no pickle."""
+        self._require_bpe()
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+        try:
+            cfg = {**self._config_dict(), "content_hash": self.content_hash}
+            (tmp / "tokenizer_config.json").write_text(json.dumps(cfg, indent=1))
+            (tmp / "norm_stats.json").write_text(
+                json.dumps({n: self.stats[n].to_dict() for n in self.embodiments}, indent=1)
+            )
+            save_file(self._tensors(), str(tmp / "codebooks.safetensors"))
+            (tmp / "bpe.json").write_text(self.bpe.to_str())
+            (tmp / "fit_report.json").write_text(json.dumps(self.fit_report, indent=1))
+            if path.exists():
+                old = path.with_name(f".{path.name}.old")
+                shutil.rmtree(old, ignore_errors=True)
+                path.rename(old)
+                tmp.rename(path)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                tmp.rename(path)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+
+    @classmethod
+    def from_pretrained(cls, path: str | os.PathLike, device: str = "cpu") -> OmniSATTokenizer:
+        path = Path(path)
+        missing = [f for f in _FILES if not (path / f).exists()]
+        if missing:
+            raise FileNotFoundError(f"{path}: not an OmniSAT tokenizer directory (missing {missing})")
+        cfg = json.loads((path / "tokenizer_config.json").read_text())
+        if cfg.get("tokenizer_class") != "OmniSATTokenizer" or cfg.get("format_version") != FORMAT_VERSION:
+            raise ValueError(
+                f"{path}: unsupported tokenizer class/version {cfg.get('tokenizer_class')}/{cfg.get('format_version')}"
+            )
+        config = OmniSATConfig.from_dict(cfg["config"])
+        layouts = {n: ActionLayout.from_dict(d) for n, d in cfg["layouts"].items()}
+        stats = {
+            n: NormStats.from_dict(d) for n, d in json.loads((path / "norm_stats.json").read_text()).items()
+        }
+        report = (
+            json.loads((path / "fit_report.json").read_text()) if (path / "fit_report.json").exists() else {}
+        )
+        tok = cls(config, layouts, stats, fit_report=report)
+        tok.modules.load_state_dict(load_file(str(path / "codebooks.safetensors")), strict=True)
+        tok.bpe = CodeBPE.from_str((path / "bpe.json").read_text(), tok.alphabet_size)
+        if tok.content_hash != cfg.get("content_hash"):
+            raise ValueError(f"{path}: content hash mismatch (files changed or corrupted since save)")
+        return tok.to(device)
+
+
+def _group_sort_key(name: str) -> tuple[int, str]:
+    order = {"position": 0, "rotation": 1, "gripper": 2}
+    return (order.get(name, 3), name)

@@ -1,0 +1,214 @@
+"""Residual vector quantization with EMA codebooks, k-means init, dead-code restarts and layer dropout.
+
+One :class:`ResidualVQ` per part group (position / rotation / gripper / ...); an item is one DoF's vector of N
+B-spline control points (or its learned latent), so the codeword dimension is N and a codebook is shared by all
+DoFs of its group, across embodiments.
+
+Two deliberate differences from lucidrains' ``ResidualVQ``:
+- *Layer dropout* follows the OmniSAT paper: every level is skipped independently with probability p (per item)
+  in training, not "drop every level after one random cutoff for the whole batch".
+- Non-finite input raises before any EMA update: one NaN batch never poisons a codebook.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+def _nearest(x: torch.Tensor, codebook: torch.Tensor) -> torch.Tensor:
+    """Index of the nearest codeword (squared L2) for every row of ``x``."""
+    # ||x||² is constant per row, so argmin over ||c||² - 2·x·c suffices (one fused addmm).
+    return torch.addmm((codebook * codebook).sum(1)[None], x, codebook.T, alpha=-2).argmin(1)
+
+
+def kmeans(
+    x: torch.Tensor, k: int, iters: int = 20, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """Lloyd's k-means with k-means++ seeding; empty clusters are re-seeded from the worst-fit points."""
+    n = len(x)
+    if n == 0:
+        raise ValueError("kmeans: no data")
+    # k-means++ seeding on a subsample keeps this O(k * m).
+    sub = x[torch.randperm(n, generator=generator)[: max(20 * k, 2048)]]
+    centers = [sub[torch.randint(len(sub), (1,), generator=generator)]]
+    dist = ((sub - centers[0]) ** 2).sum(1)
+    for _ in range(1, k):
+        probs = dist / dist.sum() if dist.sum() > 0 else torch.full_like(dist, 1 / len(dist))
+        c = sub[torch.multinomial(probs, 1, generator=generator)]
+        centers.append(c)
+        dist = torch.minimum(dist, ((sub - c) ** 2).sum(1))
+    centers = torch.cat(centers)
+    for _ in range(iters):
+        assign = _nearest(x, centers)
+        counts = torch.bincount(assign, minlength=k).to(x.dtype)
+        sums = torch.zeros_like(centers).index_add_(0, assign, x)
+        empty = counts == 0
+        centers = torch.where(empty[:, None], centers, sums / counts.clamp(min=1)[:, None])
+        if empty.any():
+            err = ((x - centers[assign]) ** 2).sum(1)
+            centers[empty] = x[err.topk(int(empty.sum())).indices]
+    return centers
+
+
+class ResidualVQ(nn.Module):
+    """L levels of EMA-updated codebooks over ``dim``-dimensional items."""
+
+    def __init__(
+        self,
+        dim: int,
+        codebook_size: int,
+        num_levels: int = 8,
+        decay: float = 0.99,
+        eps: float = 1e-5,
+        dead_code_threshold: float = 1.0,
+        layer_dropout: float = 0.1,
+    ) -> None:
+        super().__init__()
+        self.dim, self.codebook_size, self.num_levels = dim, codebook_size, num_levels
+        self.decay, self.eps = decay, eps
+        self.dead_code_threshold, self.layer_dropout = dead_code_threshold, layer_dropout
+        self.register_buffer("codebooks", torch.zeros(num_levels, codebook_size, dim))
+        self.register_buffer("ema_count", torch.ones(num_levels, codebook_size))
+        self.register_buffer("ema_sum", torch.zeros(num_levels, codebook_size, dim))
+        self.register_buffer("initialized", torch.tensor(False))
+
+    # -- initialization -------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def kmeans_init(
+        self,
+        x: torch.Tensor,
+        iters: int = 20,
+        batch_items: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        """Residual k-means, level by level, on a sample of items ``[M, dim]``.
+
+        ``batch_items`` is the number of items per training batch: the EMA counts start at the k-means cluster
+        sizes rescaled to one batch, so the first EMA steps neither erase the init nor mark used codes dead.
+        """
+        _check_finite(x, "kmeans_init")
+        residual = x.float()
+        for level in range(self.num_levels):
+            k = self.codebook_size
+            if len(residual) < k:  # tiny data: repeat points (with jitter) so every code starts somewhere
+                reps = math.ceil(k / len(residual))
+                residual_k = residual.repeat(reps, 1)
+                residual_k = residual_k + 1e-4 * torch.randn(residual_k.shape, generator=generator)
+            else:
+                residual_k = residual
+            centers = kmeans(residual_k, k, iters=iters, generator=generator)
+            self.codebooks[level] = centers
+            assign = _nearest(residual, centers)
+            counts = torch.bincount(assign, minlength=k).float()
+            # EMA state consistent with the init (avoids the embed_avg/cluster_size mismatch of lucidrains#66).
+            per_batch = (batch_items or len(residual)) / len(residual)
+            self.ema_count[level] = (counts * per_batch).clamp(min=self.eps)
+            self.ema_sum[level] = centers * self.ema_count[level][:, None]
+            residual = residual - centers[assign]
+        self.initialized.fill_(True)
+
+    # -- inference ------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """``[M, dim]`` -> codes ``[M, L]`` (all levels, deterministic)."""
+        _check_finite(x, "ResidualVQ.encode")
+        residual = x
+        codes = []
+        for level in range(self.num_levels):
+            cb = self.codebooks[level].to(x.dtype)
+            idx = _nearest(residual, cb)
+            codes.append(idx)
+            residual = residual - cb[idx]
+        return torch.stack(codes, 1)
+
+    def decode(self, codes: torch.Tensor) -> torch.Tensor:
+        """Codes ``[M, l]`` with ``l <= L`` -> ``[M, dim]``. A code of -1 means "level missing": contributes 0."""
+        if codes.shape[1] > self.num_levels:
+            raise ValueError(f"{codes.shape[1]} levels given, the quantizer has {self.num_levels}")
+        out = torch.zeros(len(codes), self.dim, dtype=self.codebooks.dtype, device=codes.device)
+        for level in range(codes.shape[1]):
+            c = codes[:, level]
+            present = c >= 0
+            out = out + torch.where(present[:, None], self.codebooks[level][c.clamp(min=0)], 0.0)
+        return out
+
+    # -- training -------------------------------------------------------------------------------------------
+    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Quantize ``[M, dim]``. In training mode also updates the EMA codebooks (from the full path).
+
+        Returns ``quantized`` (straight-through, all levels), ``dropped`` (straight-through, with each level skipped
+        independently with p = ``layer_dropout`` in training; equal to ``quantized`` in eval), ``codes [M, L]`` and
+        ``commit_loss`` (MSE between the input and its detached quantization).
+        """
+        _check_finite(x, "ResidualVQ.forward")
+        codes = self.encode(x.detach())
+        q_full = self.decode(codes).to(x.dtype)
+        if self.training:
+            self._ema_update(x.detach().float(), codes)
+            keep = torch.rand(codes.shape, generator=generator, device=codes.device) >= self.layer_dropout
+            # Re-quantize with dropout: a skipped level passes its residual on, so later levels learn to cover it.
+            residual = x.detach()
+            q_drop = torch.zeros_like(x)
+            for level in range(self.num_levels):
+                cb = self.codebooks[level].to(x.dtype)
+                q_l = cb[_nearest(residual, cb)] * keep[:, level : level + 1]
+                q_drop = q_drop + q_l
+                residual = residual - q_l
+        else:
+            q_drop = q_full
+        return {
+            "quantized": x + (q_full - x).detach(),
+            "dropped": x + (q_drop - x).detach(),
+            "codes": codes,
+            "commit_loss": torch.mean((x - q_full.detach()) ** 2),
+        }
+
+    @torch.no_grad()
+    def _ema_update(self, x: torch.Tensor, codes: torch.Tensor) -> None:
+        residual = x
+        for level in range(self.num_levels):
+            idx = codes[:, level]
+            res_in = residual
+            counts = torch.bincount(idx, minlength=self.codebook_size).float()
+            sums = torch.zeros(self.codebook_size, self.dim, device=x.device).index_add_(0, idx, res_in)
+            self.ema_count[level].mul_(self.decay).add_(counts, alpha=1 - self.decay)
+            self.ema_sum[level].mul_(self.decay).add_(sums, alpha=1 - self.decay)
+            n = self.ema_count[level].sum()
+            smoothed = (self.ema_count[level] + self.eps) / (n + self.codebook_size * self.eps) * n
+            # The next level's residual uses the codewords the codes were assigned with.
+            residual = res_in - self.codebooks[level][idx]
+            self.codebooks[level] = self.ema_sum[level] / smoothed[:, None]
+            self._restart_dead(level, res_in)
+
+    @torch.no_grad()
+    def _restart_dead(self, level: int, residual_in: torch.Tensor) -> None:
+        """Codes used less than ``dead_code_threshold`` times per batch (EMA) restart at random batch residuals."""
+        dead = self.ema_count[level] < self.dead_code_threshold
+        n_dead = int(dead.sum())
+        if n_dead == 0 or len(residual_in) == 0:
+            return
+        pick = residual_in[torch.randint(len(residual_in), (n_dead,), device=residual_in.device)]
+        self.codebooks[level][dead] = pick
+        self.ema_count[level][dead] = self.dead_code_threshold
+        self.ema_sum[level][dead] = pick * self.dead_code_threshold
+
+    @torch.no_grad()
+    def usage(self, codes: torch.Tensor) -> list[dict[str, float]]:
+        """Per level: fraction of codes used and perplexity (exp of the code-distribution entropy)."""
+        out = []
+        for level in range(codes.shape[1]):
+            c = codes[:, level]
+            c = c[c >= 0]
+            counts = torch.bincount(c, minlength=self.codebook_size).float()
+            p = counts / counts.sum().clamp(min=1)
+            ent = -(p[p > 0] * p[p > 0].log()).sum()
+            out.append({"used": float((counts > 0).float().mean()), "perplexity": float(ent.exp())})
+        return out
+
+
+def _check_finite(x: torch.Tensor, where: str) -> None:
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{where}: non-finite values in input; refusing to quantize (codebooks untouched)")
