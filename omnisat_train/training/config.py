@@ -1,0 +1,510 @@
+"""The recipe config: frozen dataclasses (a docstring under each field), a named registry, CLI overrides, json.
+
+    python recipes/emu3_finetune.py --config emu3_8b --train.lr 1e-4 --resume
+
+``--config NAME`` picks a registered recipe (default ``cpu_smoke``); every other ``--section.field VALUE`` (or
+``--section.field=VALUE``) replaces one field, converted to the field's type; a bare ``--flag`` sets a bool field to
+True. ``--help`` lists every field with its type, default and docstring. The resolved config is dumped as json
+into every run and checkpoint and loads back to an equal object.
+
+Units: batch sizes count *packed rows* of ``data.seq_len`` tokens (one row holds one or more samples), learning
+rates are per optimizer step, ``*_steps`` count optimizer steps (not micro-batches).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import math
+import os
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from omnisat_train.training.dataclass_cli import apply_overrides, coerce, describe_fields, parse_args
+
+
+def _check(ok: bool, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The decoder: a local HF Emu3 checkpoint, or a random one built from the sizes below."""
+
+    path: str | None = None
+    """Directory of an HF-format Emu3 checkpoint (``save_pretrained`` layout, e.g. ``BAAI/Emu3-Base`` converted
+    to HF). None builds a random ``Emu3ForCausalLM`` from the sizes below (tests, CPU smoke)."""
+    vocab_size: int = 184_622
+    """Base vocabulary (text + visual tokens) before ``add_action_tokens`` appends the action vocabulary."""
+    hidden_size: int = 4096
+    """Model width d."""
+    intermediate_size: int = 14_336
+    """SwiGLU MLP width."""
+    num_hidden_layers: int = 32
+    """Decoder layers L."""
+    num_attention_heads: int = 32
+    """Query heads."""
+    num_key_value_heads: int = 8
+    """Key/value heads (grouped-query attention)."""
+    max_position_embeddings: int = 9216
+    """Longest position the RoPE tables cover; must be >= ``data.seq_len``."""
+    dtype: Literal["float32", "bfloat16"] = "bfloat16"
+    """Dtype the weights are created/loaded in. float32 with ``train.mixed_precision=bf16`` keeps fp32 master
+    weights under autocast (DDP, one process); DeepSpeed keeps its own fp32 master copy, so bf16 is right there."""
+    attn_implementation: Literal["sdpa", "eager", "flash_attention_2"] = "sdpa"
+    """HF attention kernel. flash_attention_2 needs the flash-attn package and a GPU; sdpa/eager work on CPU."""
+    gradient_checkpointing: bool = False
+    """Recompute each decoder layer in backward: activations drop from ~50·d to ~2·d bytes per token per layer
+    (see launch/README.md), at the cost of one extra forward."""
+    dropout: float = 0.0
+    """Emu3's ``attention_dropout``, which the HF model also applies to embeddings and residuals (its default
+    0.1 is set on purpose here, never inherited)."""
+
+    def __post_init__(self) -> None:
+        _check(
+            self.hidden_size % self.num_attention_heads == 0,
+            "model.hidden_size must divide by num_attention_heads",
+        )
+        _check(
+            self.num_attention_heads % self.num_key_value_heads == 0,
+            "model.num_attention_heads must divide by num_key_value_heads",
+        )
+        _check(0.0 <= self.dropout < 1.0, f"model.dropout must be in [0, 1), got {self.dropout}")
+
+    def text_config_kwargs(self) -> dict[str, Any]:
+        """Every size of ``transformers.Emu3TextConfig`` set explicitly (its defaults are the 8.5B model)."""
+        return {
+            "vocab_size": self.vocab_size,
+            "hidden_size": self.hidden_size,
+            "intermediate_size": self.intermediate_size,
+            "num_hidden_layers": self.num_hidden_layers,
+            "num_attention_heads": self.num_attention_heads,
+            "num_key_value_heads": self.num_key_value_heads,
+            "max_position_embeddings": self.max_position_embeddings,
+            "attention_dropout": self.dropout,
+        }
+
+
+@dataclass(frozen=True)
+class ActionTokenizerConfig:
+    """The OmniSAT action tokenizer: a saved one, or fitted at the start of the run."""
+
+    path: str | None = None
+    """Directory of a saved OmniSAT tokenizer (``save_pretrained``). None fits one on the training mixture
+    before training, with the preset below."""
+    preset: str = "default"
+    """OmniSAT preset (``omnisat_train.tokenizer.config.PRESETS``) used when fitting on the fly."""
+    fit_steps: int | None = None
+    """Fitting steps when fitting on the fly; None keeps the preset's."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where samples come from and how long a packed row is."""
+
+    mixture: str = "robot_human_4to1"
+    """Mixture table ``data_mixing/<mixture>.yaml`` (embodiments, shards, weights)."""
+    shard_dir: str = "data/shards"
+    """Directory of the pretokenized webdataset shards the mixture names, relative to the working directory."""
+    seq_len: int = 8192
+    """Tokens per packed row."""
+    build_smoke_data: bool = False
+    """Pretokenize the small real datasets bundled in ``data/`` into ``shard_dir`` first (CPU smoke, CI)."""
+    num_workers: int = 4
+    """DataLoader worker processes per rank."""
+
+    def __post_init__(self) -> None:
+        _check(self.seq_len >= 16, f"data.seq_len must be >= 16, got {self.seq_len}")
+        _check(self.num_workers >= 0, "data.num_workers must be >= 0")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimizer, schedule, batch arithmetic and the run's stopping rules."""
+
+    lr: float = 5e-5
+    """AdamW peak learning rate."""
+    betas: tuple[float, float] = (0.9, 0.95)
+    """AdamW betas."""
+    eps: float = 1e-8
+    """AdamW epsilon."""
+    weight_decay: float = 0.1
+    """AdamW decoupled weight decay (not applied to norms and biases)."""
+    global_batch_size: int | None = 256
+    """Packed rows per optimizer step over all ranks. None: ``grad_accum_steps × micro_batch_size × world``."""
+    micro_batch_size: int = 1
+    """Packed rows per rank per forward/backward."""
+    grad_accum_steps: int | None = None
+    """Micro-batches per optimizer step: THE one place gradient accumulation is decided (the DeepSpeed JSONs say
+    "auto", the accelerate YAMLs say nothing). None derives it from ``global_batch_size``; if both are set they
+    must agree. Read it through :meth:`grad_accum_steps_for`."""
+    mixed_precision: Literal["no", "bf16", "fp16"] = "bf16"
+    """accelerate's mixed precision; also fills the DeepSpeed JSONs' ``bf16.enabled: "auto"``."""
+    epochs: float = 10.0
+    """Passes over the training mixture (an epoch is defined by the data pipeline's epoch length)."""
+    warmup_epochs: float = 1.0
+    """Linear warmup length in epochs (ignored when ``warmup_steps`` is set)."""
+    warmup_steps: int | None = None
+    """Linear warmup length in optimizer steps; overrides ``warmup_epochs``."""
+    max_steps: int | None = None
+    """Stop after this many optimizer steps; overrides ``epochs`` (the schedule ends here too)."""
+    lr_schedule: Literal["cosine", "constant"] = "cosine"
+    """Shape after warmup: cosine decay to ``min_lr_ratio × lr``, or constant."""
+    min_lr_ratio: float = 0.0
+    """Final learning rate of the cosine as a fraction of ``lr``."""
+    clip_grad_norm: float | None = 1.0
+    """Global gradient-norm clip (also fills DeepSpeed's ``gradient_clipping``); None disables clipping."""
+    seed: int = 42
+    """Seed of model init, data order and every random choice of the run."""
+    nonfinite_patience: int = 10
+    """A NaN/inf loss skips the step; this many in a row stop the run with a checkpoint and a clear message."""
+
+    def __post_init__(self) -> None:
+        _check(self.lr > 0, f"train.lr must be > 0, got {self.lr}")
+        _check(all(0.0 <= b < 1.0 for b in self.betas), f"train.betas must be in [0, 1), got {self.betas}")
+        _check(self.micro_batch_size >= 1, "train.micro_batch_size must be >= 1")
+        _check(
+            self.global_batch_size is not None or self.grad_accum_steps is not None,
+            "set train.global_batch_size or train.grad_accum_steps (both are None)",
+        )
+        _check(
+            self.global_batch_size is None or self.global_batch_size >= 1,
+            "train.global_batch_size must be >= 1",
+        )
+        _check(
+            self.grad_accum_steps is None or self.grad_accum_steps >= 1, "train.grad_accum_steps must be >= 1"
+        )
+        _check(self.epochs > 0, f"train.epochs must be > 0, got {self.epochs}")
+        _check(self.warmup_epochs >= 0, "train.warmup_epochs must be >= 0")
+        _check(self.warmup_steps is None or self.warmup_steps >= 0, "train.warmup_steps must be >= 0")
+        _check(self.max_steps is None or self.max_steps >= 1, "train.max_steps must be >= 1")
+        _check(0.0 <= self.min_lr_ratio <= 1.0, "train.min_lr_ratio must be in [0, 1]")
+        _check(
+            self.clip_grad_norm is None or self.clip_grad_norm > 0, "train.clip_grad_norm must be > 0 or None"
+        )
+        _check(self.nonfinite_patience >= 1, "train.nonfinite_patience must be >= 1")
+
+    def grad_accum_steps_for(self, world_size: int) -> int:
+        """Gradient-accumulation steps for ``world_size`` data-parallel ranks (the recipe passes this to
+        ``Accelerator(gradient_accumulation_steps=...)`` and into the DeepSpeed JSON's "auto")."""
+        per_micro_step = self.micro_batch_size * world_size
+        if self.grad_accum_steps is not None:
+            if (
+                self.global_batch_size is not None
+                and self.grad_accum_steps * per_micro_step != self.global_batch_size
+            ):
+                raise ValueError(
+                    f"train.grad_accum_steps={self.grad_accum_steps} × micro_batch_size={self.micro_batch_size} × "
+                    f"world_size={world_size} = {self.grad_accum_steps * per_micro_step} rows per step, but "
+                    f"train.global_batch_size={self.global_batch_size}; set one of them to none"
+                )
+            return self.grad_accum_steps
+        assert self.global_batch_size is not None  # __post_init__
+        if self.global_batch_size % per_micro_step:
+            raise ValueError(
+                f"train.global_batch_size={self.global_batch_size} is not a multiple of micro_batch_size="
+                f"{self.micro_batch_size} × world_size={world_size}"
+            )
+        return self.global_batch_size // per_micro_step
+
+    def schedule_steps(self, steps_per_epoch: int) -> tuple[int, int]:
+        """``(warmup_steps, total_steps)`` in optimizer steps, given the data pipeline's epoch length."""
+        if steps_per_epoch < 1:
+            raise ValueError(f"steps_per_epoch must be >= 1, got {steps_per_epoch}")
+        total = self.max_steps if self.max_steps is not None else math.ceil(self.epochs * steps_per_epoch)
+        warmup = (
+            self.warmup_steps
+            if self.warmup_steps is not None
+            else round(self.warmup_epochs * steps_per_epoch)
+        )
+        return min(warmup, total), total
+
+    def lr_multiplier(self, step: int, warmup_steps: int, total_steps: int) -> float:
+        """Learning-rate factor for optimizer step ``step`` (0-based): linear warmup from ``1/warmup`` to 1,
+        then cosine to ``min_lr_ratio`` at ``total_steps`` (or constant). A ``LambdaLR`` lambda."""
+        if step < warmup_steps:
+            return (step + 1) / warmup_steps
+        if self.lr_schedule == "constant":
+            return 1.0
+        progress = min(1.0, (step - warmup_steps) / max(1, total_steps - warmup_steps))
+        return self.min_lr_ratio + (1.0 - self.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of the per-type losses: ``L = λ_act·L_act + λ_vis·L_vis``."""
+
+    lambda_act: float = 1.0
+    """Weight of the action-token loss."""
+    lambda_vis: float = 0.3
+    """Weight of the visual-token (world-model) loss."""
+    vision_loss_off: tuple[str, ...] = ()
+    """Embodiments whose visual tokens get no loss (their λ_vis is 0); every other embodiment uses lambda_vis."""
+
+    def __post_init__(self) -> None:
+        _check(self.lambda_act >= 0 and self.lambda_vis >= 0, "loss weights must be >= 0")
+        _check(self.lambda_act + self.lambda_vis > 0, "loss.lambda_act and loss.lambda_vis are both 0")
+
+    def vision_weight(self, embodiment: str) -> float:
+        """λ_vis for ``embodiment`` (0 where its vision loss is switched off)."""
+        return 0.0 if embodiment in self.vision_loss_off else self.lambda_vis
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Held-back episodes, decoded and compared in original units."""
+
+    every_steps: int = 500
+    """Evaluate every this many optimizer steps (and at the end); 0 disables evaluation."""
+    holdout_episodes: int = 8
+    """Episodes per embodiment held back from training (chosen by a stable hash of the episode id)."""
+    horizon: int | None = None
+    """Action steps decoded and compared per chunk; None uses the chunk length of the data."""
+    plot_episodes: int = 1
+    """Decoded-vs-true trajectory plots logged per embodiment at each evaluation."""
+
+    def __post_init__(self) -> None:
+        _check(self.every_steps >= 0, "eval.every_steps must be >= 0")
+        _check(self.holdout_episodes >= 0, "eval.holdout_episodes must be >= 0")
+        _check(self.horizon is None or self.horizon >= 1, "eval.horizon must be >= 1")
+
+
+@dataclass(frozen=True)
+class CheckpointConfig:
+    """When checkpoints are written and how many stay on disk."""
+
+    every_steps: int = 1000
+    """Write a checkpoint every this many optimizer steps (and at the end, on preemption, on a NaN stop)."""
+    keep_last: int = 3
+    """Numbered checkpoints kept; older ones are deleted after a new one is complete."""
+
+    def __post_init__(self) -> None:
+        _check(self.every_steps >= 1, "checkpoint.every_steps must be >= 1")
+        _check(self.keep_last >= 1, "checkpoint.keep_last must be >= 1")
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    """wandb and the JSONL metrics file."""
+
+    wandb_mode: Literal["auto", "online", "offline", "disabled"] = "auto"
+    """auto: ``WANDB_MODE`` if set, else online with a ``WANDB_API_KEY``, else offline (``wandb sync`` later)."""
+    project: str = "omnisat-train"
+    """wandb project."""
+    entity: str | None = None
+    """wandb entity (team); None uses the default of the API key."""
+    every_steps: int = 10
+    """Log training metrics every this many optimizer steps."""
+
+    def __post_init__(self) -> None:
+        _check(self.every_steps >= 1, "logging.every_steps must be >= 1")
+
+
+@dataclass(frozen=True)
+class DistributedConfig:
+    """How processes talk. The launcher (accelerate launch / torchrun / Slurm) decides how many there are."""
+
+    deepspeed_config: str | None = None
+    """A DeepSpeed JSON (``launch/ds_zero*.json``) the recipe hands to accelerate itself: for torchrun or one
+    process. None uses whatever ``accelerate launch --config_file launch/...yaml`` set up (or DDP / no
+    distribution)."""
+    backend: Literal["auto", "nccl", "gloo"] = "auto"
+    """Process-group backend: auto is nccl with CUDA and gloo without (accelerate needs gloo spelled out on
+    CPU, or DeepSpeed sees a different world size than accelerate)."""
+    expected_world_size: int | None = None
+    """Fail at start unless exactly this many processes run (``accelerate launch --cpu --num_processes 2``
+    silently starts one)."""
+
+
+@dataclass(frozen=True)
+class RecipeConfig:
+    """One training run."""
+
+    name: str
+    """Registry name of the recipe."""
+    model: ModelConfig = ModelConfig()
+    """The decoder."""
+    action_tokenizer: ActionTokenizerConfig = ActionTokenizerConfig()
+    """The OmniSAT tokenizer."""
+    data: DataConfig = DataConfig()
+    """Data mixture and packing length."""
+    train: TrainConfig = TrainConfig()
+    """Optimizer, schedule, batch arithmetic."""
+    loss: LossConfig = LossConfig()
+    """Per-type loss weights."""
+    eval: EvalConfig = EvalConfig()
+    """Evaluation on held-back episodes."""
+    checkpoint: CheckpointConfig = CheckpointConfig()
+    """Checkpoint cadence and retention."""
+    logging: LoggingConfig = LoggingConfig()
+    """wandb and metric logging."""
+    distributed: DistributedConfig = DistributedConfig()
+    """Process group and DeepSpeed."""
+    output_dir: str = "runs"
+    """Parent of the run directory."""
+    run_name: str | None = None
+    """Run directory name under ``output_dir``; None uses the recipe name."""
+    resume: bool = False
+    """Continue from the latest complete checkpoint of the run directory (exact: weights, optimizer,
+    scheduler, RNG, data position, wandb run)."""
+    resume_from: str | None = None
+    """Continue from this checkpoint directory instead (implies resume)."""
+
+    def __post_init__(self) -> None:
+        _check(bool(self.name), "name must not be empty")
+        _check(
+            self.data.seq_len <= self.model.max_position_embeddings or self.model.path is not None,
+            f"data.seq_len={self.data.seq_len} exceeds model.max_position_embeddings="
+            f"{self.model.max_position_embeddings}",
+        )
+
+    @property
+    def run_dir(self) -> Path:
+        """``<output_dir>/<run_name or name>``: metrics, wandb files and ``checkpoints/`` live here."""
+        return Path(self.output_dir) / (self.run_name or self.name)
+
+    @property
+    def resuming(self) -> bool:
+        return self.resume or self.resume_from is not None
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The registry. Add a recipe with `_register(RecipeConfig(name=..., ...))`; names are unique.
+
+CONFIGS: dict[str, RecipeConfig] = {}
+
+
+def _register(cfg: RecipeConfig) -> RecipeConfig:
+    if cfg.name in CONFIGS:
+        raise ValueError(f"recipe config {cfg.name!r} is registered twice")
+    CONFIGS[cfg.name] = cfg
+    return cfg
+
+
+def get_config(name: str) -> RecipeConfig:
+    """The registered recipe ``name``; an unknown name is an error that suggests the closest one."""
+    if name not in CONFIGS:
+        close = difflib.get_close_matches(name, list(CONFIGS), n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise KeyError(f"unknown recipe config {name!r}{hint} known: {sorted(CONFIGS)}")
+    return CONFIGS[name]
+
+
+_register(
+    RecipeConfig(
+        name="cpu_smoke",
+        # A ~1 M-parameter random Emu3 on the bundled real data: minutes on 2 CPU cores, loss visibly falling.
+        model=ModelConfig(
+            vocab_size=2048,
+            hidden_size=128,
+            intermediate_size=256,
+            num_hidden_layers=2,
+            num_attention_heads=4,
+            num_key_value_heads=2,
+            max_position_embeddings=1024,
+            dtype="float32",
+        ),
+        action_tokenizer=ActionTokenizerConfig(preset="tiny"),
+        data=DataConfig(
+            mixture="cpu_smoke",
+            shard_dir="runs/cpu_smoke_shards",
+            seq_len=512,
+            build_smoke_data=True,
+            num_workers=0,
+        ),
+        # bf16 autocast is slower than fp32 on CPU (measured in ../shared/notes/stack-on-cpu.md).
+        train=TrainConfig(
+            lr=1e-3,
+            global_batch_size=8,
+            micro_batch_size=4,
+            mixed_precision="no",
+            max_steps=40,
+            warmup_steps=4,
+            seed=0,
+        ),
+        eval=EvalConfig(every_steps=20, holdout_episodes=2),
+        checkpoint=CheckpointConfig(every_steps=20, keep_last=2),
+        logging=LoggingConfig(every_steps=5),
+    )
+)
+
+_register(
+    RecipeConfig(
+        name="emu3_8b",
+        # The paper's fine-tune: AdamW 5e-5, 256 rows per step, cosine with one warmup epoch, 10 epochs,
+        # λ_vis 0.3, robot:human 4:1. Launch with launch/accelerate_8gpu_zero2.yaml (or zero3 / multinode).
+        model=ModelConfig(
+            path="models/Emu3-Base-hf",
+            dtype="bfloat16",
+            attn_implementation="flash_attention_2",
+            # 8k rows without it need ~53 GB of activations per GPU (launch/README.md).
+            gradient_checkpointing=True,
+        ),
+        data=DataConfig(mixture="robot_human_4to1", seq_len=8192),
+        train=TrainConfig(lr=5e-5, global_batch_size=256, micro_batch_size=1, mixed_precision="bf16"),
+        loss=LossConfig(lambda_act=1.0, lambda_vis=0.3),
+        eval=EvalConfig(every_steps=1000, holdout_episodes=16),
+        checkpoint=CheckpointConfig(every_steps=1000, keep_last=3),
+    )
+)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Serialization: a plain json-able dict (tuples become lists) and back, strictly typed.
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """The config as plain json-able data."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def config_from_dict(data: dict[str, Any], cls: type = RecipeConfig) -> Any:
+    """Rebuild a config from :func:`config_to_dict` output; unknown keys and wrong types are errors."""
+    return coerce(data, cls, where=cls.__name__)
+
+
+def save_config_json(cfg: RecipeConfig, path: str | os.PathLike) -> Path:
+    """Write the resolved config atomically (temp file + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(config_to_dict(cfg), indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def load_config_json(path: str | os.PathLike) -> RecipeConfig:
+    return config_from_dict(json.loads(Path(path).read_text()))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The command line.
+
+
+def parse_cli(argv: Sequence[str] | None = None, *, default: str = "cpu_smoke") -> RecipeConfig:
+    """``[--config NAME] [--section.field VALUE ...]`` -> the validated :class:`RecipeConfig`.
+
+    Unknown fields or recipe names raise ``KeyError`` (with the closest names), bad values ``ValueError``
+    naming the argument; ``--help`` prints every field and exits.
+    """
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "--help" in args or "-h" in args:
+        print(help_text())
+        raise SystemExit(0)
+    options, overrides = parse_args(args, RecipeConfig, options=("config",))
+    return apply_overrides(get_config(options.get("config", default)), overrides)
+
+
+def help_text(cfg: RecipeConfig | None = None) -> str:
+    """Usage, the registered recipes and every field with its type, default and docstring."""
+    cfg = cfg or get_config("cpu_smoke")
+    head = [
+        "usage: emu3_finetune.py [--config NAME] [--section.field VALUE ...] [--bool-field]",
+        f"recipes: {', '.join(sorted(CONFIGS))}; defaults below are {cfg.name}'s",
+    ]
+    return "\n".join(head + describe_fields(cfg))
