@@ -1,0 +1,164 @@
+"""The CPU smoke dataset: pretokenized shards built by one call from the real episodes bundled in ``data/smoke/``.
+
+``build_smoke_shards(out_dir)`` fits everything a smoke run needs, from the bundled data only (no Hub), and
+pretokenizes into ``out_dir``::
+
+    out_dir/
+        text_tokenizer/       byte-level BPE trained on the Bridge instructions + Emu3 specials + visual tokens
+        vqvae/                a tiny random-init Emu3VQVAE (seeded): 64x64 frames -> 16x16 grids of 64 codes
+        action_tokenizer/     OmniSAT fitted on both embodiments (small codebooks, a few steps)
+        shards/robot/ ...     Bridge WidowX: 25 episodes, 2 keyframes each, one real camera view
+        shards/human/ ...     MediaPipe hand keypoints: 7 episodes of 2-3 keyframes, no camera frames
+        smoke.json            manifest (written last: its presence means the build is complete)
+
+The build is deterministic and resumable: finished parts are loaded, not refitted, and pretokenization resumes
+shard by shard. ``data_mixing/cpu_smoke.yaml`` mixes the two shard sets (its patterns are relative to ``shards/``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from omnisat_train.embodiment import EmbodimentSpec, load_embodiment_specs
+from omnisat_train.pretokenize import Tokenizers, pretokenize, read_spec_episodes
+from omnisat_train.shards import atomic_write_json
+
+#: The bundled raw episodes (a repo checkout; see data/smoke/README.md for sources and licenses).
+SMOKE_DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "smoke"
+SMOKE_SPECS = SMOKE_DATA_DIR / "embodiments.yaml"
+MANIFEST = "smoke.json"
+#: Bump when the build changes what it produces: an old out_dir is then rebuilt instead of reused.
+SMOKE_VERSION = 1
+SEED = 0
+
+
+def tiny_vqvae_config():
+    """A ~0.3M-parameter Emu3VQVAE: spatial factor 4 (three resolution levels), 64 codes."""
+    from transformers import Emu3VQVAEConfig
+
+    return Emu3VQVAEConfig(
+        codebook_size=64, embed_dim=4, latent_channels=4, base_channels=32, channel_multiplier=[1, 1, 1],
+        num_res_blocks=1, attn_resolutions=[], temporal_downsample_factor=2, hidden_size=32, num_attention_heads=1,
+    )  # fmt: skip
+
+
+def smoke_omnisat_config():
+    """OmniSAT small enough to fit in ~3 s on 2 cores; 5-step robot chunks and 30-step human chunks."""
+    from omnisat_train.tokenizer.config import GroupConfig, preset
+
+    groups = {"position": GroupConfig(32, 3), "rotation": GroupConfig(32, 3), "gripper": GroupConfig(16, 0)}
+    return preset(
+        "tiny", chunk_len=5, extra_chunk_lens=(30,), groups=groups, default_group=GroupConfig(32, 3),
+        num_levels=3, steps=8, batch_size=256, kmeans_init_chunks=512, kmeans_iters=5,
+        bpe_vocab_size=256, bpe_train_chunks=1000, seed=SEED,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class SmokeArtifacts:
+    """Paths of a built smoke dataset."""
+
+    root: Path
+    shards: Path
+    """Holds one shard set per embodiment (``robot/``, ``human/``): the ``data_root`` of ``cpu_smoke.yaml``."""
+    text_tokenizer: Path
+    vqvae: Path
+    action_tokenizer: Path
+    action_tokenizer_hash: str
+    embodiments: tuple[str, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
+
+
+def _load_or_build_text_tokenizer(path: Path, specs: dict[str, EmbodimentSpec], episodes: dict, codebook_size: int):
+    from transformers import PreTrainedTokenizerFast
+
+    from omnisat_train.text_tokenizer import train_instruction_tokenizer
+
+    if (path / "tokenizer.json").is_file():
+        return PreTrainedTokenizerFast.from_pretrained(path)
+    texts = [e.instruction for name in specs for e in episodes[name] if getattr(e, "instruction", None)]
+    tok = train_instruction_tokenizer(texts, vocab_size=384, codebook_size=codebook_size)
+    tok.save_pretrained(path)
+    return tok
+
+
+def _load_or_build_vqvae(path: Path):
+    from transformers import Emu3VQVAE
+
+    if (path / "config.json").is_file():
+        return Emu3VQVAE.from_pretrained(path).eval()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(SEED)
+        model = Emu3VQVAE(tiny_vqvae_config()).eval()
+    model.save_pretrained(path)
+    return model
+
+
+def _load_or_fit_action_tokenizer(path: Path, specs: dict[str, EmbodimentSpec], episodes: dict):
+    from omnisat_train.episodes.episode import Episode
+    from omnisat_train.tokenizer.omnisat import EmbodimentData, OmniSATTokenizer
+
+    if (path / "tokenizer_config.json").is_file():
+        return OmniSATTokenizer.from_pretrained(path)
+    data = [
+        EmbodimentData(name, [e.actions for e in episodes[name] if isinstance(e, Episode)], spec.layout)
+        for name, spec in specs.items()
+    ]
+    tok = OmniSATTokenizer.fit(data, config=smoke_omnisat_config(), progress=False)
+    tok.save_pretrained(path)
+    return tok
+
+
+def load_smoke_artifacts(out_dir: str | Path) -> SmokeArtifacts | None:
+    """The artifacts of a complete build in ``out_dir`` (None when absent, incomplete or from another version)."""
+    manifest = Path(out_dir) / MANIFEST
+    if not manifest.is_file():
+        return None
+    d = json.loads(manifest.read_text())
+    if d.get("version") != SMOKE_VERSION:
+        return None
+    a = d["artifacts"]
+    return SmokeArtifacts(
+        root=Path(a["root"]), shards=Path(a["shards"]), text_tokenizer=Path(a["text_tokenizer"]),
+        vqvae=Path(a["vqvae"]), action_tokenizer=Path(a["action_tokenizer"]),
+        action_tokenizer_hash=a["action_tokenizer_hash"], embodiments=tuple(a["embodiments"]),
+    )  # fmt: skip
+
+
+def build_smoke_shards(out_dir: str | Path, *, episodes_per_shard: int = 4, progress: bool = False) -> SmokeArtifacts:
+    """Build (or reuse) the pretokenized smoke dataset in ``out_dir``; returns its paths. Single process."""
+    from omnisat_train.vision import VQImageEncoder
+
+    out = Path(out_dir).resolve()
+    done = load_smoke_artifacts(out)
+    if done is not None:
+        return done
+    if not SMOKE_SPECS.is_file():
+        raise FileNotFoundError(f"bundled smoke data not found at {SMOKE_DATA_DIR} (needs a repo checkout)")
+    out.mkdir(parents=True, exist_ok=True)
+    specs = load_embodiment_specs(SMOKE_SPECS)
+    episodes = {name: read_spec_episodes(spec) for name, spec in specs.items()}
+
+    vqvae = _load_or_build_vqvae(out / "vqvae")
+    text = _load_or_build_text_tokenizer(out / "text_tokenizer", specs, episodes, vqvae.config.codebook_size)
+    action = _load_or_fit_action_tokenizer(out / "action_tokenizer", specs, episodes)
+    tok = Tokenizers(action=action, frames=VQImageEncoder(vqvae), text=text)
+    pretokenize(
+        list(specs.values()), tok, out / "shards", episodes=episodes,
+        episodes_per_shard=episodes_per_shard, progress=progress,
+    )  # fmt: skip
+    artifacts = SmokeArtifacts(
+        root=out, shards=out / "shards", text_tokenizer=out / "text_tokenizer", vqvae=out / "vqvae",
+        action_tokenizer=out / "action_tokenizer", action_tokenizer_hash=action.content_hash,
+        embodiments=tuple(specs),
+    )  # fmt: skip
+    atomic_write_json(out / MANIFEST, {"version": SMOKE_VERSION, "artifacts": artifacts.to_dict()})
+    return artifacts
