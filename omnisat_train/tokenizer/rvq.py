@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -31,16 +32,18 @@ def kmeans(
     n = len(x)
     if n == 0:
         raise ValueError("kmeans: no data")
-    # k-means++ seeding on a subsample keeps this O(k * m).
-    sub = x[torch.randperm(n, generator=generator)[: max(20 * k, 2048)]]
-    centers = [sub[torch.randint(len(sub), (1,), generator=generator)]]
-    dist = ((sub - centers[0]) ** 2).sum(1)
+    # k-means++ seeding on a subsample, in numpy: k sequential small steps are cheaper there than as torch ops.
+    seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
+    rng = np.random.default_rng(seed)
+    sub = x[torch.randperm(n, generator=generator)[: max(8 * k, 2048)]].double().cpu().numpy()
+    chosen = [int(rng.integers(len(sub)))]
+    dist = ((sub - sub[chosen[0]]) ** 2).sum(1)
     for _ in range(1, k):
-        probs = dist / dist.sum() if dist.sum() > 0 else torch.full_like(dist, 1 / len(dist))
-        c = sub[torch.multinomial(probs, 1, generator=generator)]
-        centers.append(c)
-        dist = torch.minimum(dist, ((sub - c) ** 2).sum(1))
-    centers = torch.cat(centers)
+        total = dist.sum()
+        j = int(rng.choice(len(sub), p=dist / total)) if total > 0 else int(rng.integers(len(sub)))
+        chosen.append(j)
+        dist = np.minimum(dist, ((sub - sub[j]) ** 2).sum(1))
+    centers = torch.from_numpy(sub[chosen]).to(x.dtype).to(x.device)
     for _ in range(iters):
         assign = _nearest(x, centers)
         counts = torch.bincount(assign, minlength=k).to(x.dtype)
@@ -147,7 +150,6 @@ class ResidualVQ(nn.Module):
         codes = self.encode(x.detach())
         q_full = self.decode(codes).to(x.dtype)
         if self.training:
-            self._ema_update(x.detach().float(), codes)
             keep = torch.rand(codes.shape, generator=generator, device=codes.device) >= self.layer_dropout
             # Re-quantize with dropout: a skipped level passes its residual on, so later levels learn to cover it.
             residual = x.detach()
@@ -157,6 +159,8 @@ class ResidualVQ(nn.Module):
                 q_l = cb[_nearest(residual, cb)] * keep[:, level : level + 1]
                 q_drop = q_drop + q_l
                 residual = residual - q_l
+            # After both paths used the same codewords: move them (EMA) towards this batch's assignments.
+            self._ema_update(x.detach().float(), codes)
         else:
             q_drop = q_full
         return {

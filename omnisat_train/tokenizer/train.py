@@ -89,8 +89,9 @@ def _load_dataset(d: EmbodimentData) -> list[np.ndarray]:
 
 def _split(n: int, frac: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     perm = rng.permutation(n)
-    n_val = int(round(frac * n)) if n >= 2 and frac > 0 else 0
-    n_val = min(max(n_val, 1 if frac > 0 and n >= 2 else 0), n - 1)
+    if n < 2 or frac <= 0:
+        return np.sort(perm), perm[:0]
+    n_val = min(max(round(frac * n), 1), n - 1)
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
@@ -164,6 +165,11 @@ def fit_tokenizer(
             rs.update(eps[i])
         stats[name] = rs.finalize()
     tok = OmniSATTokenizer(cfg, layouts, stats).to(cfg.device)
+    if cfg.bpe_vocab_size is not None and cfg.bpe_vocab_size < tok.alphabet_size:
+        raise ValueError(
+            f"BPE vocab_size={cfg.bpe_vocab_size} is smaller than the base alphabet ({tok.alphabet_size} symbols); "
+            "raise bpe_vocab_size or use symbol_map='group'"
+        )
     norm = {n: [stats[n].normalize(raw[n][i]) for i in splits[n][0]] for n in names}
     train = {n: ChunkSampler(norm[n]) for n in names}
     val = {n: ChunkSampler([stats[n].normalize(raw[n][i]) for i in splits[n][1]]) for n in names}
@@ -208,7 +214,7 @@ def fit_tokenizer(
                 losses["loss"].backward()
                 opt.step()
             if step % 10 == 0 or step == steps - 1:
-                rec = {k: float(v) for k, v in losses.items()}
+                rec = {k: float(v.detach()) for k, v in losses.items()}
                 history.append({"step": step, **rec})
                 bar.set_postfix(loss=f"{rec['loss']:.2e}")
         tok.modules.eval()

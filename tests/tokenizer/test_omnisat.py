@@ -1,0 +1,201 @@
+"""OmniSATTokenizer end to end on real robosuite Panda teleop data (tiny preset for speed)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from omnisat_train.tokenizer.config import OmniSATConfig, preset
+from omnisat_train.tokenizer.layout import ActionLayout
+from omnisat_train.tokenizer.omnisat import EmbodimentData, OmniSATTokenizer
+
+
+def test_round_trip_error_and_lengths(panda_tok, panda_chunks):
+    ids = panda_tok.encode(panda_chunks, embodiment="panda")
+    assert all(0 <= i < panda_tok.vocab_size for row in ids for i in row)
+    rec = panda_tok.decode(ids, horizon=30, embodiment="panda")
+    assert rec.shape == panda_chunks.shape and rec.dtype == np.float32
+    st = panda_tok.stats["panda"]
+    mae_norm = np.abs(st.normalize(rec) - st.normalize(panda_chunks)).mean()
+    fit_only = np.abs(
+        st.normalize(np.stack(panda_tok.spline_roundtrip(panda_chunks, "panda"))) - st.normalize(panda_chunks)
+    ).mean()
+    # These chunks are from a training episode or not (split by seed); either way the quantizer adds little.
+    assert fit_only < mae_norm < fit_only + 0.03
+    assert mae_norm < 0.06
+    # BPE shortens the 7 DoF x 4 level = 28 code stream.
+    assert panda_tok.codes_per_chunk("panda") == 28
+    assert np.mean([len(r) for r in ids]) < 28
+
+
+def test_fit_report_and_inspect(panda_tok):
+    rep = panda_tok.fit_report["embodiments"]["panda"]
+    assert rep["train_episodes"] + rep["val_episodes"] == 5 and rep["val_episodes"] == 1
+    for split in ("train", "val"):
+        r = rep[split]
+        assert r["mae_norm"] >= r["fit_mae_norm"] > 0
+        assert r["tokens_mean"] <= r["codes_per_chunk"]
+        assert set(r["group_mae_norm"]) == {"position", "rotation", "gripper"}
+    assert 0.01 < rep["train_outside_fraction"] < 0.03  # 1st/99th percentiles: ~2% outside, not clipped
+    usage = rep["codebook_usage"]
+    assert len(usage["position"]) == 4 and all(0 < lvl["used"] <= 1 for lvl in usage["position"])
+    info = panda_tok.inspect()
+    assert (
+        info["embodiments"]["panda"]["codes_per_chunk"] == 28
+        and info["content_hash"] == panda_tok.content_hash
+    )
+
+
+def test_any_horizon_and_variable_length_chunks(panda_tok, panda_episodes):
+    ep = panda_episodes[2]
+    chunks = [ep[0:10], ep[100:130], ep[200:250], ep[300:302]]
+    ids = panda_tok.encode(chunks, embodiment="panda")
+    # Decode the 30-step chunk at 60 steps: the same motion sampled twice as finely.
+    fine = panda_tok.decode([ids[1]], horizon=60, embodiment="panda")[0]
+    coarse = panda_tok.decode([ids[1]], horizon=30, embodiment="panda")[0]
+    np.testing.assert_allclose(fine[[0, -1]], coarse[[0, -1]], atol=1e-5)  # same curve: endpoints coincide
+    assert fine.shape == (60, 7)
+
+
+def test_save_load_identical_ids(panda_tok, panda_chunks, tmp_path):
+    panda_tok.save_pretrained(tmp_path / "tok")
+    assert {p.name for p in (tmp_path / "tok").iterdir()} >= {
+        "tokenizer_config.json",
+        "norm_stats.json",
+        "codebooks.safetensors",
+        "bpe.json",
+    }
+    loaded = OmniSATTokenizer.from_pretrained(tmp_path / "tok")
+    assert loaded.content_hash == panda_tok.content_hash
+    assert loaded.encode(panda_chunks, "panda") == panda_tok.encode(panda_chunks, "panda")
+    # A tampered file is detected, not silently used.
+    stats = (tmp_path / "tok" / "norm_stats.json").read_text().replace('"count": ', '"count": 1')
+    (tmp_path / "tok" / "norm_stats.json").write_text(stats)
+    with pytest.raises(ValueError, match="content hash mismatch"):
+        OmniSATTokenizer.from_pretrained(tmp_path / "tok")
+
+
+def test_fit_is_reproducible(panda_episodes, panda_tok):
+    again = OmniSATTokenizer.fit(
+        panda_episodes, ActionLayout.single_arm(7), preset("tiny"), embodiment="panda", progress=False
+    )
+    assert again.content_hash == panda_tok.content_hash
+
+
+def test_strict_and_relaxed_decode_of_corrupted_sequences(panda_tok, panda_chunks):
+    ids = panda_tok.encode(panda_chunks[:4], "panda")
+    corrupted = [ids[0][:-2], [*ids[1], panda_tok.vocab_size + 5], [], ids[3]]
+    with pytest.raises(ValueError, match="chunk 0 is malformed"):
+        panda_tok.decode(corrupted, horizon=30, embodiment="panda")
+    res = panda_tok.decode(corrupted, horizon=30, embodiment="panda", strict=False)
+    assert res.valid.tolist() == [False, False, False, True]
+    assert "missing" in res.repairs[0] and "out-of-range" in res.repairs[1] and res.repairs[3] == ""
+    assert res.actions.shape == (4, 30, 7) and np.isfinite(res.actions).all()
+    # The id out of range was dropped, the rest decoded exactly as before.
+    np.testing.assert_allclose(res.actions[1], panda_tok.decode([ids[1]], 30, "panda")[0], atol=1e-6)
+    # The empty sequence decodes to the dataset's mid-range, *flagged* invalid (never a silent zero chunk).
+    np.testing.assert_allclose(
+        res.actions[2], np.broadcast_to(panda_tok.stats["panda"].center, (30, 7)), atol=1e-5
+    )
+
+
+def test_level_major_truncation_decodes_coarse(panda_episodes, panda_chunks):
+    cfg = dataclasses.replace(preset("tiny"), order="level_major", bpe_vocab_size=None)
+    tok = OmniSATTokenizer.fit(
+        panda_episodes, ActionLayout.single_arm(7), cfg, embodiment="panda", progress=False
+    )
+    ids = tok.encode(panda_chunks, "panda")
+    st = tok.stats["panda"]
+    target = st.normalize(panda_chunks)
+    errs = []
+    for levels in (1, 2, 4):
+        res = tok.decode([row[: 7 * levels] for row in ids], 30, "panda", strict=False)
+        assert res.valid.all() == (levels == 4)
+        errs.append(np.abs(st.normalize(res.actions) - target).mean())
+    assert errs[0] > errs[1] > errs[2]
+
+
+@pytest.mark.parametrize(
+    ("bad", "msg"),
+    [
+        (lambda c: np.where(np.arange(30)[None, :, None] == 3, np.nan, c), "non-finite"),
+        (lambda c: np.where(c > 0, np.inf, c), "non-finite"),
+        (lambda c: c[:, :, :6], "D=6"),
+        (lambda c: (c * 100).astype(np.int64), "not floating point"),
+        (lambda c: c[:, :1], "T=1"),
+        (lambda c: c[:0], "empty"),
+        (lambda c: c[0], "2-D"),
+        (lambda c: torch.from_numpy(c).int(), "not floating point"),
+    ],
+)
+def test_bad_input_is_a_clear_error(panda_tok, panda_chunks, bad, msg):
+    with pytest.raises(ValueError, match=msg):
+        panda_tok.encode(bad(panda_chunks[:3].copy()), "panda")
+
+
+def test_bad_fit_input_raises_before_training(panda_episodes, panda_tok):
+    lay = ActionLayout.single_arm(7)
+    poisoned = [e.copy() for e in panda_episodes]
+    poisoned[-1][10, 2] = np.nan  # the last episode: everything before it would already be "seen"
+    with pytest.raises(ValueError, match="episode 4: non-finite value at step 10, dim 2"):
+        OmniSATTokenizer.fit(poisoned, lay, preset("tiny"), progress=False)
+    with pytest.raises(ValueError, match=r"shape \(261, 6\)"):
+        OmniSATTokenizer.fit([panda_episodes[0][:, :6]], lay, preset("tiny"), progress=False)
+    with pytest.raises(ValueError, match="no episodes"):
+        OmniSATTokenizer.fit([], lay, preset("tiny"), progress=False)
+    with pytest.raises(ValueError, match="unknown embodiment"):
+        panda_tok.encode(panda_episodes[0][None, :30], "b")
+    with pytest.raises(ValueError, match="smaller than the base alphabet"):
+        OmniSATTokenizer.fit(
+            panda_episodes, lay, dataclasses.replace(preset("tiny"), bpe_vocab_size=300), progress=False
+        )
+
+
+def test_one_token_space_for_several_embodiments(panda_episodes, handover_episodes, hand_episodes):
+    """Single arm (7-D), dual arm (14-D) and a human hand (fingers group) share group codebooks."""
+    handover, hand = handover_episodes, hand_episodes
+    dual = ActionLayout(dim=14, position=(0, 1, 2, 7, 8, 9), rotation=(3, 4, 5, 10, 11, 12), gripper=(6, 13))
+    tok = OmniSATTokenizer.fit(
+        [
+            EmbodimentData("panda", panda_episodes, ActionLayout.single_arm(7)),
+            EmbodimentData("handover", handover, dual),
+            EmbodimentData("hand", hand, ActionLayout(dim=9, extra={"fingers": tuple(range(9))})),
+        ],
+        config=preset("tiny"),
+        progress=False,
+    )
+    assert tok.embodiments == ["hand", "handover", "panda"]
+    assert tok.group_names == ["position", "rotation", "gripper", "fingers"]
+    assert tok.codes_per_chunk("handover") == 2 * tok.codes_per_chunk("panda") == 56
+    for name, eps in (("panda", panda_episodes), ("handover", handover), ("hand", hand)):
+        chunk = eps[0][None, 20:50]
+        rec = tok.decode(tok.encode(chunk, name), 30, name)
+        st = tok.stats[name]
+        assert np.abs(st.normalize(rec) - st.normalize(chunk)).mean() < 0.15, name
+    # Same group, same codebook: position codes of the single arm are valid codes for the dual arm.
+    with pytest.raises(ValueError, match="several embodiments"):
+        tok.encode(panda_episodes[0][None, :30])
+
+
+def test_learned_encoder_trains(panda_episodes, panda_chunks):
+    cfg = dataclasses.replace(preset("tiny"), encoder="mlp", steps=20)
+    tok = OmniSATTokenizer.fit(
+        panda_episodes, ActionLayout.single_arm(7), cfg, embodiment="panda", progress=False
+    )
+    hist = tok.fit_report["loss_history"]
+    assert hist[-1]["recon"] < hist[0]["recon"] * 1.05
+    assert any(
+        p.abs().sum() > 0 for p in tok.encoders["position"].net[2].parameters()
+    )  # it moved from identity
+    rec = tok.decode(tok.encode(panda_chunks, "panda"), 30, "panda")
+    assert np.isfinite(rec).all()
+
+
+def test_config_round_trip():
+    cfg = preset("paper")
+    assert OmniSATConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="unknown fields"):
+        OmniSATConfig.from_dict({"bogus": 1})
+    with pytest.raises(ValueError, match="unknown OmniSAT preset"):
+        preset("nope")
