@@ -210,7 +210,7 @@ def load_embodiment_specs(path: str | Path) -> dict[str, EmbodimentSpec]:
         raise ValueError(
             f"{path}: expected a mapping (one spec, or 'embodiments: [...]'), got {type(doc).__name__}"
         )
-    entries = doc["embodiments"] if "embodiments" in doc else [doc]
+    entries = doc.get("embodiments", [doc])
     if not isinstance(entries, list) or not entries:
         raise ValueError(f"{path}: 'embodiments' must be a non-empty list")
     specs: dict[str, EmbodimentSpec] = {}

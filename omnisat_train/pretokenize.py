@@ -90,7 +90,9 @@ class SkippedEpisode:
 # --------------------------------------------------------------------------------------------- reading a spec
 
 
-def _nan_tolerant_npz(path: Path, action_keys: list[str], read: Callable[[Path], list[Episode]]) -> list[Episode | SkippedEpisode]:
+def _nan_tolerant_npz(
+    path: Path, action_keys: list[str], read: Callable[[Path], list[Episode]]
+) -> list[Episode | SkippedEpisode]:
     """Read an npz source where some episodes may hold NaN/inf actions.
 
     :class:`Episode` refuses non-finite actions (rightly), so a reader aborts the whole file on one bad episode.
@@ -156,9 +158,13 @@ def read_spec_episodes(spec: EmbodimentSpec) -> list[Episode | SkippedEpisode]:
         from omnisat_train.episodes.lerobot import read_lerobot
 
         if views:
-            raise ValueError(f"embodiment {spec.name!r}: the LeRobot reader does not decode camera videos; set camera_views: []")
+            raise ValueError(
+                f"embodiment {spec.name!r}: the LeRobot reader does not decode camera videos; set camera_views: []"
+            )
         return list(read_lerobot(src.path, **opts, **common))
-    raise ValueError(f"embodiment {spec.name!r}: unknown source format {src.format!r} (npz, rlds, hdf5, lerobot)")
+    raise ValueError(
+        f"embodiment {spec.name!r}: unknown source format {src.format!r} (npz, rlds, hdf5, lerobot)"
+    )
 
 
 def check_episode(ep: Episode, spec: EmbodimentSpec) -> str | None:
@@ -173,7 +179,9 @@ def check_episode(ep: Episode, spec: EmbodimentSpec) -> str | None:
         if ep.frames is None:
             return f"missing frames: no camera frames, the spec wants views {list(spec.camera_views)}"
         if ep.frames.shape[1] != len(spec.camera_views):
-            return f"missing frames: {ep.frames.shape[1]} camera views, the spec wants {list(spec.camera_views)}"
+            return (
+                f"missing frames: {ep.frames.shape[1]} camera views, the spec wants {list(spec.camera_views)}"
+            )
         for t in spec.keyframe_starts(len(ep)):
             for v, name in enumerate(spec.camera_views):
                 # All-zero frames are padding for a view that was not recorded (Bridge's image_3).
@@ -249,7 +257,12 @@ class Tokenizers:
 
 
 def tokenize_episodes(
-    episodes: Sequence[Episode], spec: EmbodimentSpec, tok: Tokenizers, *, vq_batch_size: int = 64, store_actions: bool = True
+    episodes: Sequence[Episode],
+    spec: EmbodimentSpec,
+    tok: Tokenizers,
+    *,
+    vq_batch_size: int = 64,
+    store_actions: bool = True,
 ) -> list[TokenizedEpisode]:
     """Good episodes of one embodiment -> :class:`TokenizedEpisode` records, every model call batched."""
     if not episodes:
@@ -264,7 +277,14 @@ def tokenize_episodes(
     if spec.camera_views:
         if tok.frames is None:
             raise ValueError(f"embodiment {spec.name!r} has camera views but no VQ adapter was given")
-        images = np.stack([ep.frames[t, v] for ep, st in zip(episodes, starts) for t in st for v in range(len(spec.camera_views))])
+        images = np.stack(
+            [
+                ep.frames[t, v]
+                for ep, st in zip(episodes, starts)
+                for t in st
+                for v in range(len(spec.camera_views))
+            ]
+        )
         for i in range(0, len(images), vq_batch_size):
             grids.extend(np.asarray(g) for g in tok.frames.encode(images[i : i + vq_batch_size]))
     texts = [ep.instruction or "" for ep in episodes]
@@ -287,7 +307,11 @@ def tokenize_episodes(
             "source": Path(str(ep.meta.get("source", spec.source.path))).name,
         }
         actions = np.stack([ep.actions[t : t + h] for t in st]) if store_actions else None
-        out.append(TokenizedEpisode(ep.episode_id, spec.name, np.asarray(instr, dtype=np.int32), frames, actions, meta))
+        out.append(
+            TokenizedEpisode(
+                ep.episode_id, spec.name, np.asarray(instr, dtype=np.int32), frames, actions, meta
+            )
+        )
     return out
 
 
@@ -333,7 +357,9 @@ def pretokenize_embodiment(
     if episodes_per_shard < 1:
         raise ValueError(f"episodes_per_shard must be >= 1, got {episodes_per_shard}")
     if spec.name not in tok.action.embodiments:
-        raise ValueError(f"the action tokenizer does not know embodiment {spec.name!r} (knows {tok.action.embodiments})")
+        raise ValueError(
+            f"the action tokenizer does not know embodiment {spec.name!r} (knows {tok.action.embodiments})"
+        )
     if hasattr(tok.action, "layout") and tok.action.layout(spec.name) != spec.layout:
         raise ValueError(f"embodiment {spec.name!r}: the action tokenizer's layout differs from the spec's")
     t0 = time.perf_counter()
@@ -350,7 +376,9 @@ def pretokenize_embodiment(
     if stats_path is not None and stats_path.is_file():
         stats = NormStats.load(stats_path)
         if stats.dim != spec.layout.dim:
-            raise ValueError(f"{stats_path}: stats for D={stats.dim}, embodiment {spec.name!r} has D={spec.layout.dim}")
+            raise ValueError(
+                f"{stats_path}: stats for D={stats.dim}, embodiment {spec.name!r} has D={spec.layout.dim}"
+            )
     else:
         stats = dataset_norm_stats(episodes, spec)
         if stats_path is not None and rank == 0:
@@ -364,11 +392,19 @@ def pretokenize_embodiment(
     fingerprint = tok.fingerprint(spec)
     result = PretokenizeResult(spec.name, root)
     mine = list(range(rank, -(-len(episodes) // episodes_per_shard), world_size))
-    bar = tqdm(total=sum(len(ids[i * episodes_per_shard : (i + 1) * episodes_per_shard]) for i in mine),
-               desc=f"pretokenize {spec.name} [rank {rank}]", unit="ep", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(
+        total=sum(len(ids[i * episodes_per_shard : (i + 1) * episodes_per_shard]) for i in mine),
+        desc=f"pretokenize {spec.name} [rank {rank}]",
+        unit="ep",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
     for s in mine:
         part = episodes[s * episodes_per_shard : (s + 1) * episodes_per_shard]
-        shard_fp = dict(fingerprint, episodes=hashlib.sha256("\n".join(e.episode_id for e in part).encode()).hexdigest()[:16])
+        shard_fp = dict(
+            fingerprint,
+            episodes=hashlib.sha256("\n".join(e.episode_id for e in part).encode()).hexdigest()[:16],
+        )
         journal = root / f"{shard_name(s)}.json"
         if journal.is_file():
             done = json.loads(journal.read_text())
@@ -396,7 +432,9 @@ def pretokenize_embodiment(
         entries = []
         if records:
             # Keys are the episode's global index: unique in the set, free of '.' and '/', stable across resumes.
-            write_shard(root / f"{shard_name(s)}.tar", [(f"e{index_of[r.episode_id]:09d}", r) for r in records])
+            write_shard(
+                root / f"{shard_name(s)}.tar", [(f"e{index_of[r.episode_id]:09d}", r) for r in records]
+            )
             entries = [{"episode_id": r.episode_id, **episode_token_counts(r)} for r in records]
         atomic_write_json(journal, {
             "shard": f"{shard_name(s)}.tar" if records else None,
@@ -423,8 +461,14 @@ def finalize_shard_set(
     n_shards = -(-num_episodes // episodes_per_shard)
     missing = [shard_name(i) for i in range(n_shards) if not (root / f"{shard_name(i)}.json").is_file()]
     if missing:
-        raise ShardFormatError(f"{root}: {len(missing)} shard(s) not finished yet: {missing[:5]}... (re-run to resume)")
-    shards, skipped, totals = [], [], {"instruction_tokens": 0, "vq_tokens": 0, "action_tokens": 0, "frames": 0}
+        raise ShardFormatError(
+            f"{root}: {len(missing)} shard(s) not finished yet: {missing[:5]}... (re-run to resume)"
+        )
+    shards, skipped, totals = (
+        [],
+        [],
+        {"instruction_tokens": 0, "vq_tokens": 0, "action_tokens": 0, "frames": 0},
+    )
     for i in range(n_shards):
         j = json.loads((root / f"{shard_name(i)}.json").read_text())
         skipped.extend(j["skipped"])
@@ -443,7 +487,12 @@ def finalize_shard_set(
         "fingerprint": fp,
         "spec": spec.to_dict(),
         "episodes_per_shard": episodes_per_shard,
-        "counts": {"episodes_in_source": num_episodes, "episodes": written, "skipped": len(skipped), **totals},
+        "counts": {
+            "episodes_in_source": num_episodes,
+            "episodes": written,
+            "skipped": len(skipped),
+            **totals,
+        },
         "shards": shards,
     }
     atomic_write_json(root / "meta.json", meta)
@@ -471,7 +520,9 @@ def pretokenize(
     once every rank has finished its shards. ``episodes`` (by embodiment name) reuses already loaded datasets.
     """
     if world_size > 1 and barrier is None:
-        raise ValueError("pretokenize with world_size > 1 needs a barrier (e.g. accelerator.wait_for_everyone)")
+        raise ValueError(
+            "pretokenize with world_size > 1 needs a barrier (e.g. accelerator.wait_for_everyone)"
+        )
     loaded = {}
     for spec in specs:
         eps = episodes[spec.name] if episodes is not None else read_spec_episodes(spec)
@@ -490,6 +541,8 @@ def pretokenize(
     if rank != 0:
         return {}
     return {
-        spec.name: finalize_shard_set(spec, tok, out_dir, num_episodes=loaded[spec.name], episodes_per_shard=episodes_per_shard)
+        spec.name: finalize_shard_set(
+            spec, tok, out_dir, num_episodes=loaded[spec.name], episodes_per_shard=episodes_per_shard
+        )
         for spec in specs
     }

@@ -77,7 +77,9 @@ class SmokeArtifacts:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
 
 
-def _load_or_build_text_tokenizer(path: Path, specs: dict[str, EmbodimentSpec], episodes: dict, codebook_size: int):
+def _load_or_build_text_tokenizer(
+    path: Path, specs: dict[str, EmbodimentSpec], episodes: dict, codebook_size: int
+):
     from transformers import PreTrainedTokenizerFast
 
     from omnisat_train.text_tokenizer import train_instruction_tokenizer
@@ -133,7 +135,9 @@ def load_smoke_artifacts(out_dir: str | Path) -> SmokeArtifacts | None:
     )  # fmt: skip
 
 
-def build_smoke_shards(out_dir: str | Path, *, episodes_per_shard: int = 4, progress: bool = False) -> SmokeArtifacts:
+def build_smoke_shards(
+    out_dir: str | Path, *, episodes_per_shard: int = 4, progress: bool = False
+) -> SmokeArtifacts:
     """Build (or reuse) the pretokenized smoke dataset in ``out_dir``; returns its paths. Single process."""
     from omnisat_train.vision import VQImageEncoder
 

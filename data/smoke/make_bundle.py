@@ -36,7 +36,9 @@ def main() -> None:
         )
 
     # Human: MediaPipe right-hand keypoints, cut into consecutive segments (no frame dropped or changed).
-    with np.load(src / "dexretarget_mediapipe_human_hand" / "mediapipe_right_hand.npz", allow_pickle=False) as z:
+    with np.load(
+        src / "dexretarget_mediapipe_human_hand" / "mediapipe_right_hand.npz", allow_pickle=False
+    ) as z:
         kp, fps = z["keypoints"], z["fps"]
     ends = np.r_[np.arange(HUMAN_SEGMENT_STEPS, len(kp), HUMAN_SEGMENT_STEPS), len(kp)].astype(np.int64)
     np.savez_compressed(HERE / "mediapipe_hand.npz", keypoints=kp, episode_ends=ends, fps=fps)
