@@ -8,9 +8,26 @@ offset, action ``first_id``) happens in the sample builder, with the model's ``A
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import IntEnum
 from typing import Any
 
 import numpy as np
+
+CONTENT_HASH_KEY = "action_content_hash"
+"""``TokenizedEpisode.meta`` key holding the ``content_hash`` of the action tokenizer that produced ``action_ids``."""
+
+
+class TokenType(IntEnum):
+    """Kind of every token of a built sample (travels with the ids, never inferred from id ranges later)."""
+
+    TEXT = 0
+    """System prompt, instruction, the ``"h*w"`` size text of an image."""
+    VISUAL = 1
+    """A VQ code of an image grid."""
+    ACTION = 2
+    """An action-tokenizer id inside an action packet."""
+    SPECIAL = 3
+    """Structure: bos, image start/end, image token, eol, eof, action start/end, embodiment tag."""
 
 
 @dataclass
