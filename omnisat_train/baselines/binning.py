@@ -1,0 +1,85 @@
+"""Per-value uniform binning (RT-2 / OpenVLA): every normalized action value -> one of 256 bins over [-1, 1].
+
+``T * Dc`` tokens per chunk, time-major (all DoFs of step 0, then step 1, ...), decoded to bin centers. Values
+outside [-1, 1] (beyond the training 1st/99th percentiles) fall in the edge bins: encode raises or, with
+``clip=True``, clips and reports them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from omnisat_train.baselines.common import BaselineTokenizer
+from omnisat_train.tokenizer.layout import ActionLayout
+
+
+@dataclass(frozen=True)
+class BinningConfig:
+    num_bins: int = 256
+    """Uniform bins over the normalized range [-1, 1] (RT-2 / OpenVLA: 256); also the vocabulary size."""
+
+    def __post_init__(self) -> None:
+        if not 2 <= self.num_bins <= 1 << 16:
+            raise ValueError(f"BinningConfig.num_bins must be in [2, 65536], got {self.num_bins}")
+
+
+class BinningTokenizer(BaselineTokenizer):
+    """The binning baseline behind the shared tokenizer interface (see module docstring)."""
+
+    kind = "binning"
+    config_cls = BinningConfig
+
+    @classmethod
+    def _fit_state(cls, x, config: BinningConfig, layout: ActionLayout) -> tuple[dict[str, np.ndarray], dict]:
+        return {}, {}  # nothing beyond the normalization stats
+
+    @property
+    def vocab_size(self) -> int:
+        return self.config.num_bins
+
+    def _encode_norm(self, x: np.ndarray) -> tuple[list[list[int]], np.ndarray, list[str]]:
+        out = np.abs(x) > 1.0
+        bad = out.reshape(len(x), -1).any(axis=1)
+        reasons = [""] * len(x)
+        for b in np.flatnonzero(bad):
+            t, d = np.argwhere(out[b])[0]
+            reasons[b] = (
+                f"{int(out[b].sum())} values outside [-1, 1] (first: {x[b, t, d]:.4g} at step {t}, dof {int(self.coded[d])})"
+            )
+        n = self.config.num_bins
+        q = np.clip(np.floor((x.astype(np.float64) + 1.0) / 2.0 * n), 0, n - 1).astype(np.int64)
+        return q.reshape(len(q), -1).tolist(), bad, reasons
+
+    def _decode_norm(self, ids, horizon: int, strict: bool):
+        n, dc = self.config.num_bins, len(self.coded)
+        length = horizon * dc
+        q = np.zeros((len(ids), length), dtype=np.int64)
+        valid = np.ones(len(ids), dtype=bool)
+        repairs = [""] * len(ids)
+        for b, seq in enumerate(ids):
+            arr = np.asarray(seq, dtype=np.int64)
+            notes = []
+            oob = (arr < 0) | (arr >= n)
+            if oob.any():
+                notes.append(f"{int(oob.sum())} ids outside [0, {n}) clamped")
+                arr = np.clip(arr, 0, n - 1)
+            if len(arr) != length:
+                notes.append(
+                    f"{len(arr)} ids for {length} expected ("
+                    + ("padded" if len(arr) < length else "truncated")
+                    + ")"
+                )
+                full = np.empty(length, dtype=np.int64)
+                k = min(len(arr), length)
+                full[:k] = arr[:k]
+                for j in range(k, length):
+                    full[j] = full[j - dc] if j >= dc else n // 2  # hold the last step
+                arr = full
+            if notes:
+                valid[b] = False
+                repairs[b] = "; ".join(notes)
+            q[b] = arr
+        x = -1.0 + (q + 0.5) * (2.0 / n)
+        return x.reshape(len(q), horizon, dc).astype(np.float32), valid, repairs
