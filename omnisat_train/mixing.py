@@ -308,7 +308,9 @@ class Packing:
     build: Callable[[TokenizedEpisode], list[Any]]
     """Episode -> samples (``SampleBuilder.build``); samples have ``len()`` in tokens."""
     collate: Callable[[list[list[Any]]], Any]
-    """Rows of samples -> a batch (``PackingCollator``)."""
+    """Rows of samples -> a batch (``PackingCollator``). Runs in the main process: workers send rows of numpy
+    samples through the pipe, which on 2 cores measured 2x faster than sending collated tensors (each tensor
+    crosses in its own shared-memory file)."""
     seq_len: int
     """Row capacity in tokens."""
     rows_per_batch: int = 1
@@ -407,7 +409,7 @@ class ConsumerBatches:
             for s, e in zip(row, embs):
                 info.samples[e] = info.samples.get(e, 0) + 1
                 info.tokens[e] = info.tokens.get(e, 0) + len(s)
-        return self.packing.collate(rows), info
+        return rows, info
 
 
 # --------------------------------------------------------------------------------------------- the loader
@@ -489,6 +491,8 @@ class MixtureLoader:
                 prefetch_factor=self.prefetch_factor, persistent_workers=False,
             )  # fmt: skip
         for batch, info in items:
+            if self.packing is not None:
+                batch = self.packing.collate(batch)
             self.batches_seen += 1
             self.consumer_states[info.role] = info.consumer_state
             for e, n in info.samples.items():

@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -546,3 +547,79 @@ def pretokenize(
         )
         for spec in specs
     }
+
+
+# --------------------------------------------------------------------------------------------- entry point
+
+
+def process_context() -> tuple[int, int, Callable[[], None] | None]:
+    """``(rank, world_size, barrier)`` of this process: accelerate's state under ``accelerate launch``/torchrun.
+
+    The world size accelerate reports is checked against ``WORLD_SIZE``: a launcher that silently starts one
+    process per "rank" without connecting them (``accelerate launch --cpu``) fails here instead of making every
+    process pretokenize the same shards.
+    """
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1, None
+    from accelerate import PartialState
+
+    state = PartialState(**({} if torch.cuda.is_available() else {"cpu": True, "backend": "gloo"}))
+    if state.num_processes != world:
+        raise RuntimeError(f"WORLD_SIZE={world} but accelerate sees {state.num_processes} process(es)")
+    return state.process_index, state.num_processes, state.wait_for_everyone
+
+
+def load_tokenizers(action_tokenizer: str | Path, text_tokenizer: str | Path, vqvae: str | Path | None, *,
+                    device: str | None = None, vq_batch_size: int = 64) -> Tokenizers:  # fmt: skip
+    """Load the three tokenizers from local directories (``save_pretrained`` outputs); the VQ model goes to
+    ``device`` (default: this process's GPU when there is one)."""
+    from transformers import AutoTokenizer, Emu3VQVAE
+
+    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
+    from omnisat_train.vision import VQImageEncoder
+
+    if device is None:
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
+    frames = None
+    if vqvae is not None:
+        model = Emu3VQVAE.from_pretrained(vqvae).to(device).eval()
+        frames = VQImageEncoder(model, batch_size=vq_batch_size)
+    return Tokenizers(
+        action=OmniSATTokenizer.from_pretrained(action_tokenizer),
+        frames=frames,
+        text=AutoTokenizer.from_pretrained(text_tokenizer),
+    )
+
+
+def run_pretokenize(
+    specs_file: str | Path,
+    out_dir: str | Path,
+    *,
+    action_tokenizer: str | Path,
+    text_tokenizer: str | Path,
+    vqvae: str | Path | None,
+    embodiments: Sequence[str] | None = None,
+    episodes_per_shard: int = 64,
+    vq_batch_size: int = 64,
+    device: str | None = None,
+    store_actions: bool = True,
+    progress: bool = True,
+) -> dict[str, dict[str, Any]]:
+    """What ``recipes/pretokenize.py`` runs: every (or the named) embodiment of a spec file, on this process's share."""
+    from omnisat_train.embodiment import load_embodiment_specs
+
+    specs = load_embodiment_specs(specs_file)
+    if embodiments:
+        unknown = set(embodiments) - set(specs)
+        if unknown:
+            raise ValueError(f"{specs_file}: no embodiment {sorted(unknown)} (has {sorted(specs)})")
+        specs = {k: specs[k] for k in embodiments}
+    rank, world, barrier = process_context()
+    tok = load_tokenizers(action_tokenizer, text_tokenizer, vqvae, device=device, vq_batch_size=vq_batch_size)
+    return pretokenize(
+        list(specs.values()), tok, out_dir, rank=rank, world_size=world, barrier=barrier,
+        episodes_per_shard=episodes_per_shard, vq_batch_size=vq_batch_size, store_actions=store_actions,
+        progress=progress and rank == 0,
+    )  # fmt: skip

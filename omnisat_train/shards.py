@@ -30,6 +30,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import tarfile
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -59,7 +60,24 @@ def _npy_bytes(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+# np.save's version-1.0 header for a C-order array, e.g. {'descr': '<i2', 'fortran_order': False, 'shape': (2, 16), }
+_NPY_HEADER = re.compile(
+    rb"\{'descr': '([<>|]?[a-z]\d+)', 'fortran_order': False, 'shape': \(([\d, ]*)\), \}"
+)
+
+
 def _npy_load(b: bytes) -> np.ndarray:
+    """``np.load`` of one ``.npy`` member; the headers this module writes are parsed directly.
+
+    ``np.load`` parses the header with ``ast.literal_eval``, which was ~45% of the loader's time per sample; the
+    data itself is a plain buffer. Anything unexpected takes the ``np.load`` path. Returns a read-only view.
+    """
+    if b[:8] == b"\x93NUMPY\x01\x00":
+        end = 10 + int.from_bytes(b[8:10], "little")
+        m = _NPY_HEADER.match(b, 10, end)
+        if m:
+            shape = tuple(int(x) for x in m.group(2).split(b",") if x.strip())
+            return np.frombuffer(b, dtype=np.dtype(m.group(1).decode()), offset=end).reshape(shape)
     return np.load(io.BytesIO(b), allow_pickle=False)
 
 
@@ -135,7 +153,7 @@ def decode_episode(files: dict[str, bytes]) -> TokenizedEpisode:
     else:
         views = [[] for _ in range(n)]
     packets = np.split(ids, np.cumsum(lengths)[:-1])
-    actions = _npy_load(files["actions.npy"]) if "actions.npy" in files else None
+    actions = np.array(_npy_load(files["actions.npy"]), dtype=np.float32) if "actions.npy" in files else None
     return TokenizedEpisode(
         episode_id=header["episode_id"],
         embodiment=header["embodiment"],

@@ -166,3 +166,30 @@ def build_smoke_shards(
     )  # fmt: skip
     atomic_write_json(out / MANIFEST, {"version": SMOKE_VERSION, "artifacts": artifacts.to_dict()})
     return artifacts
+
+
+def smoke_sample_builder(artifacts: SmokeArtifacts, max_length: int = 8192):
+    """``(text_tokenizer, SampleBuilder)`` for the smoke shards, without a model.
+
+    The action vocab is the one :func:`omnisat_train.vocab.add_action_tokens` gives a model whose embedding has
+    ``len(text_tokenizer)`` rows (no row padding): action ids, ``<|action start|>``/``<|action end|>``, one tag
+    per embodiment. The training recipe gets the same from ``add_action_tokens`` on its model.
+    """
+    from transformers import PreTrainedTokenizerFast
+
+    from omnisat_train.sequence import SampleBuilder, SampleConfig
+    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
+    from omnisat_train.vision import ImageLayout
+    from omnisat_train.vocab import ActionVocab
+
+    text = PreTrainedTokenizerFast.from_pretrained(artifacts.text_tokenizer)
+    action = OmniSATTokenizer.from_pretrained(artifacts.action_tokenizer)
+    first, size, embs = len(text), action.vocab_size, tuple(action.embodiments)
+    vocab = ActionVocab(
+        first_id=first, size=size, action_start_id=first + size, action_end_id=first + size + 1,
+        embodiments=embs, embodiment_tag_ids=tuple(range(first + size + 2, first + size + 2 + len(embs))),
+        content_hash=action.content_hash, vocab_size=first + size + 2 + len(embs),
+    )  # fmt: skip
+    codebook = json.loads((artifacts.vqvae / "config.json").read_text())["codebook_size"]
+    layout = ImageLayout.from_tokenizer(text, codebook)
+    return text, SampleBuilder(vocab, layout, SampleConfig(max_length=max_length, bos_id=text.bos_token_id))
