@@ -10,7 +10,7 @@ as soon as masks are uneven (torchtitan's argument). So the training loop does t
 micro-batches (torchtitan's pattern, per (kind, embodiment) instead of one global count):
 
     counts = TargetCounts.from_batches(micro_batches, num_embodiments).all_reduce()   # global N_k^e
-    divisor = grad_divisor(accelerator)          # what accelerate/DeepSpeed and DDP divide the gradient by
+    divisor = grad_divisor(accelerator.gradient_accumulation_steps, accelerator.num_processes)
     for batch in micro_batches:
         with accelerator.accumulate(model):
             out = vla_loss(model, batch, counts, config, grad_divisor=divisor)
