@@ -190,3 +190,47 @@ def test_fast_refuses_a_vocab_smaller_than_its_alphabet(panda):
     train, _ = panda
     with pytest.raises(ValueError, match="raise vocab_size or lower scale"):
         FASTTokenizer.fit(train, config=FASTConfig(scale=200, vocab_size=1024))
+
+
+def _reference_recipe_lengths(train: np.ndarray, test: np.ndarray, scale: float, vocab: int) -> np.ndarray:
+    """Token counts of the reference FAST processor's recipe, rebuilt from its description (peer-tokenizers.md):
+    DCT -> round(coef*scale) -> row-major -> chr(int - min_token) -> ByteLevel BPE (min_frequency 2)."""
+    from tokenizers import ByteLevelBPETokenizer, trainers
+
+    from omnisat_train.baselines.fast import dct_matrix
+
+    def ints(x):
+        return (
+            np.rint(np.einsum("kt,btd->bkd", dct_matrix(x.shape[1]), x) * scale)
+            .astype(int)
+            .reshape(len(x), -1)
+        )
+
+    a = ints(train)
+    lo, hi = a.min(), a.max()
+
+    def strings(q):
+        return ["".join(map(chr, np.maximum(r - lo, 0))) for r in q]
+
+    bpe = ByteLevelBPETokenizer()
+    trainer = trainers.BpeTrainer(vocab_size=vocab, min_frequency=2, special_tokens=[], show_progress=False,
+                                  initial_alphabet=[chr(i) for i in range(hi - lo + 1)], max_token_length=10000)  # fmt: skip
+    bpe._tokenizer.train_from_iterator(strings(a), trainer=trainer)
+    return np.array([len(e.ids) for e in bpe._tokenizer.encode_batch(strings(ints(test)))])
+
+
+def test_fast_matches_the_reference_on_the_synthetic_set():
+    """On the notes' synthetic set (a 100-episode version: fast), the reference-compatible word split gives the
+    reference recipe's token count within 5%, plain BPE never needs more, and the MAE is the reference's 1.03e-2."""
+    from omnisat_train.baselines.synthetic import synthetic_split
+
+    train, test = synthetic_split(num_episodes=100)
+    lay = ActionLayout.single_arm(7)
+    ref = _reference_recipe_lengths(train, test, 10, 2048).mean()
+    split = FASTTokenizer.fit(train, lay, FASTConfig(scale=10, vocab_size=2048, word_split="reference"))
+    plain = FASTTokenizer.fit(train, lay, FASTConfig(scale=10, vocab_size=2048))
+    ids = split.encode(test)
+    ours = np.mean([len(i) for i in ids])
+    assert abs(ours / ref - 1) < 0.05
+    assert np.mean([len(i) for i in plain.encode(test)]) <= ours
+    assert np.abs(split.decode(ids, 30) - test).mean() == pytest.approx(1.03e-2, rel=0.05)
