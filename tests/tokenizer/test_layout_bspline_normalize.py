@@ -108,7 +108,7 @@ def test_reservoir_percentiles_close_when_subsampled(panda_episodes):
 
 
 def test_constant_dof_is_shifted_not_blown_up():
-    st = compute_norm_stats([np.zeros((50, 2), np.float32) + [0.0, 3.0]], dim=2)
+    st = compute_norm_stats([np.tile(np.array([0.0, 3.0], np.float32), (50, 1))], dim=2)
     np.testing.assert_allclose(st.normalize(np.array([[0.5, 3.5]], np.float32)), [[0.5, 0.5]])
     with pytest.raises(ValueError, match="non-finite"):
         RunningStats(2).update(np.array([[np.nan, 0.0]]))

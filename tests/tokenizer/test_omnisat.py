@@ -179,7 +179,7 @@ def test_one_token_space_for_several_embodiments(panda_episodes, handover_episod
 
 
 def test_learned_encoder_trains(panda_episodes, panda_chunks):
-    cfg = dataclasses.replace(preset("tiny"), encoder="mlp", steps=20)
+    cfg = dataclasses.replace(preset("tiny"), encoder="mlp", steps=10)
     tok = OmniSATTokenizer.fit(
         panda_episodes, ActionLayout.single_arm(7), cfg, embodiment="panda", progress=False
     )

@@ -1,3 +1,5 @@
+import itertools
+
 import numpy as np
 import pytest
 import torch
@@ -27,7 +29,7 @@ def test_error_falls_as_levels_are_added(ctrl_items):
     vq.kmeans_init(ctrl_items, iters=10)
     codes = vq.encode(ctrl_items)
     errs = [(vq.decode(codes[:, :k]) - ctrl_items).pow(2).mean().item() for k in range(0, 9)]
-    assert all(b < a for a, b in zip(errs, errs[1:], strict=False)), errs
+    assert all(b < a for a, b in itertools.pairwise(errs)), errs
     assert errs[8] < 0.05 * errs[1]
     # Missing levels (-1) contribute nothing: same as decoding the prefix.
     padded = torch.cat([codes[:, :3], torch.full_like(codes[:, 3:], -1)], 1)
