@@ -74,14 +74,19 @@ def measure(
 def run(out: Path, *, seconds: float = 20.0, workers: tuple[int, ...] = (0, 2), warmup: int = 10,
         rows_per_batch: int = 1, data: Path | None = None) -> dict:  # fmt: skip
     """Measure every worker count, write ``loader.json`` and ``loader.md`` into ``out``; returns the report."""
-    cores = sorted(os.sched_getaffinity(0))[:2]
+    before, threads = os.sched_getaffinity(0), torch.get_num_threads()
+    cores = sorted(before)[:2]
     os.sched_setaffinity(0, cores)  # workers inherit it: the whole loader gets 2 cores
     torch.set_num_threads(1)
-    with tempfile.TemporaryDirectory() as tmp:
-        artifacts = build_smoke_shards(data or Path(tmp) / "smoke")
-        text, builder = smoke_sample_builder(artifacts, max_length=CONTEXT)
-        runs = [measure(artifacts.shards, builder, text.pad_token_id, workers=w, seconds=seconds, warmup=warmup,
-                        rows_per_batch=rows_per_batch) for w in workers]  # fmt: skip
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            artifacts = build_smoke_shards(data or Path(tmp) / "smoke")
+            text, builder = smoke_sample_builder(artifacts, max_length=CONTEXT)
+            runs = [measure(artifacts.shards, builder, text.pad_token_id, workers=w, seconds=seconds,
+                            warmup=warmup, rows_per_batch=rows_per_batch) for w in workers]  # fmt: skip
+    finally:
+        os.sched_setaffinity(0, before)
+        torch.set_num_threads(threads)
     consumed = {f"{m:.0%}": consumption_tokens_per_s(m) for m in MFU_RANGE}
     target = 10 * max(consumed.values())
     best = max(runs, key=lambda r: r["tokens_per_s"])

@@ -200,23 +200,28 @@ def dataset_norm_stats(episodes: Sequence[Episode | SkippedEpisode], spec: Embod
     return stats.finalize()
 
 
-def check_stats_agree(dataset: NormStats, tokenizer: NormStats, name: str, tolerance: float = 0.5) -> None:
-    """Refuse a tokenizer whose normalization does not fit this dataset (wrong dataset, or wrong units).
+def check_stats_agree(
+    dataset: NormStats, tokenizer: NormStats, name: str, *, max_abs: float = 2.0, min_half_span: float = 0.05
+) -> None:
+    """Refuse a tokenizer whose normalization does not fit this dataset (other data, or other units).
 
-    The tokenizer's stats come from its own fit (a train split), so they never match exactly; what must hold is
-    that the dataset's 1st-99th percentile range lands near [-1, 1] under the tokenizer's normalization.
+    The tokenizer's stats come from its own fit (a train split, maybe of a larger dataset), so they never match
+    exactly and a subset may well span less. What is refused: the dataset's 1st-99th percentile range landing
+    beyond ``±max_abs`` in the tokenizer's normalized space (e.g. millimetres fed to a tokenizer fit on metres), or
+    spanning less than ``±min_half_span`` of it on a DoF that does move (metres fed to a millimetre tokenizer).
     """
     lo = np.asarray(tokenizer.normalize(dataset.q01.astype(np.float32)))
     hi = np.asarray(tokenizer.normalize(dataset.q99.astype(np.float32)))
-    err = np.maximum(np.abs(lo + 1), np.abs(hi - 1))
-    constant = (dataset.q99 - dataset.q01) < 1e-6
-    err = np.where(constant, np.abs(lo), err)
-    if (err > tolerance).any():
-        d = int(np.argmax(err))
+    moving = (dataset.q99 - dataset.q01) > 1e-6
+    too_far = np.maximum(np.abs(lo), np.abs(hi)) > max_abs
+    too_narrow = moving & ((hi - lo) / 2 < min_half_span)
+    bad = too_far | too_narrow
+    if bad.any():
+        d = int(np.argmax(bad))
         raise ValueError(
             f"embodiment {name!r}: the action tokenizer's normalization does not fit this dataset: dim {d} has "
             f"q01..q99 = {dataset.q01[d]:.4g}..{dataset.q99[d]:.4g}, which the tokenizer maps to "
-            f"{lo[d]:.3f}..{hi[d]:.3f} instead of about -1..1 (tokenizer fit on other data, or other units?)"
+            f"{lo[d]:.3f}..{hi[d]:.3f} instead of roughly -1..1 (tokenizer fit on other data, or other units?)"
         )
 
 

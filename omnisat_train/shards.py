@@ -230,11 +230,14 @@ class ShardReader:
 
     def _build_index(self) -> list[tuple[str, dict[str, tuple[int, int]]]]:
         groups: dict[str, dict[str, tuple[int, int]]] = {}
+        size = self.path.stat().st_size
         try:
             with tarfile.open(self.path, "r:") as tar:
                 for m in tar:
                     if not m.isfile():
                         continue
+                    if m.offset_data + m.size > size:
+                        raise ShardFormatError(f"{self.path}: truncated inside member {m.name!r}")
                     key, _, ext = m.name.rpartition("/")[2].partition(".")
                     groups.setdefault(key, {})[ext] = (m.offset_data, m.size)
         except tarfile.TarError as e:
@@ -372,7 +375,13 @@ class ShardSet:
 
     def __iter__(self) -> Iterator[TokenizedEpisode]:
         for entry in self.shards:
-            yield from read_shard(entry.path)
+            reader = ShardReader(entry.path)
+            if len(reader) != entry.num_samples:  # a tar cut between samples still parses: count them
+                raise ShardFormatError(
+                    f"{entry.path}: {len(reader)} samples, meta.json lists {entry.num_samples}"
+                )
+            yield from reader
+            reader.close()
 
 
 def find_shard_sets(paths: Sequence[Path]) -> dict[Path, ShardSet]:
