@@ -13,7 +13,8 @@ from omnisat_train.vocab import add_action_tokens
 
 from .conftest import CODEBOOK, HORIZON, KEYFRAMES, tiny_emu3
 
-SEQ_LEN = 1024
+CONTEXT = 1024  # tokens per sample (window) at most
+ROW = 1600  # packed row length: the three ~525-token Bridge samples share one row
 
 
 def test_bridge_round_trip(text_tokenizer, action_tokenizer, bridge, bridge_episodes):
@@ -21,7 +22,7 @@ def test_bridge_round_trip(text_tokenizer, action_tokenizer, bridge, bridge_epis
     vocab = add_action_tokens(model, action_tokenizer, text_tokenizer)
     layout = ImageLayout.from_tokenizer(text_tokenizer, codebook_size=CODEBOOK)
     builder = SampleBuilder(
-        vocab, layout, SampleConfig(max_length=SEQ_LEN, bos_id=text_tokenizer.bos_token_id)
+        vocab, layout, SampleConfig(max_length=CONTEXT, bos_id=text_tokenizer.bos_token_id)
     )
 
     samples = [s for ep in bridge_episodes for s in builder.build(ep)]
@@ -33,13 +34,11 @@ def test_bridge_round_trip(text_tokenizer, action_tokenizer, bridge, bridge_epis
         assert len(s) == 1 + len(ep.instruction_ids) + 1 + len(KEYFRAMES) * n_views * view + packets
         assert (s.token_type == TokenType.VISUAL).sum() == len(KEYFRAMES) * n_views * 64
 
-    packer = SequencePacker(SEQ_LEN, buffer_size=8)
+    packer = SequencePacker(ROW, buffer_size=8)
     rows = list(packer(samples))
-    collate = PackingCollator(SEQ_LEN, pad_id=text_tokenizer.pad_token_id)
-    batch = collate(rows)
-    assert batch.input_ids.shape == (len(rows), SEQ_LEN) and sorted(map(len, batch.seq_lens)) == sorted(
-        map(len, rows)
-    )
+    assert len(rows) == 1 and len(rows[0]) == 3 and packer.stats.efficiency > 0.97
+    batch = PackingCollator(ROW, pad_id=text_tokenizer.pad_token_id)(rows)
+    assert batch.input_ids.shape == (1, ROW) and batch.seq_lens == [[len(s) for s in rows[0]]]
 
     # A few optimizer steps on the packed batch: the loss is finite, every term present, and it goes down.
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
