@@ -13,14 +13,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 from torch import nn
+from transformers import LogitsProcessor
 
 from omnisat_train.tokenizer.base import ActionTokenizer, DecodeResult
 from omnisat_train.vocab import ActionVocab
-
-try:  # transformers is an optional dependency of the package (the tokenizer alone does not need it)
-    from transformers import LogitsProcessor
-except ImportError:  # pragma: no cover
-    LogitsProcessor = object  # type: ignore[assignment,misc]
 
 
 class ActionPacketLogitsProcessor(LogitsProcessor):
