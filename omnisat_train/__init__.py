@@ -12,11 +12,37 @@ __version__ = "0.1.0"
 
 # name -> module that defines it. Lazy so `import omnisat_train` does not import transformers.
 _EXPORTS = {
+    # tokenizer
     "ActionLayout": "omnisat_train.tokenizer.layout",
     "ActionTokenizer": "omnisat_train.tokenizer.base",
     "DecodeResult": "omnisat_train.tokenizer.base",
     "TokenizerInputError": "omnisat_train.tokenizer.base",
     "BSpline": "omnisat_train.tokenizer.bspline",
+    "NormStats": "omnisat_train.tokenizer.normalize",
+    "compute_norm_stats": "omnisat_train.tokenizer.normalize",
+    "OmniSATConfig": "omnisat_train.tokenizer.config",
+    "GroupConfig": "omnisat_train.tokenizer.config",
+    "OmniSATTokenizer": "omnisat_train.tokenizer.omnisat",
+    "EmbodimentData": "omnisat_train.tokenizer.omnisat",
+    # baselines
+    "FASTTokenizer": "omnisat_train.baselines",
+    "BEASTTokenizer": "omnisat_train.baselines",
+    "BinningTokenizer": "omnisat_train.baselines",
+    # episodes
+    "Episode": "omnisat_train.episodes",
+    # plugin core
+    "add_action_tokens": "omnisat_train.vocab",
+    "ActionVocab": "omnisat_train.vocab",
+    "ImageLayout": "omnisat_train.vision",
+    "VQImageEncoder": "omnisat_train.vision",
+    "SampleBuilder": "omnisat_train.sequence",
+    "SequencePacker": "omnisat_train.packing",
+    "vla_loss": "omnisat_train.loss",
+    "predict_actions": "omnisat_train.generation",
+    # data
+    "TokenizedEpisode": "omnisat_train.records",
+    "load_mixture": "omnisat_train.mixing",
+    "MixtureLoader": "omnisat_train.mixing",
 }
 
 __all__ = sorted([*_EXPORTS, "__version__"])
