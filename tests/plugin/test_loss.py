@@ -219,3 +219,29 @@ def test_weights_and_bad_input(setup):
     metrics.update(out)
     m = metrics.compute()
     assert out.share.item() == pytest.approx((m["loss/act/e0"] + m["loss/act/e1"]) / 2, rel=1e-5)
+
+
+def test_flash_layout_batch_gives_the_same_loss(setup):
+    """The padding-free flash layout (one row, cu_seq_lens) through the same loss: same value and gradients.
+
+    Run on sdpa, where transformers derives the same block-diagonal mask from the restarting position ids
+    (use_cache=False), so this checks our flattened labels, masks and shift, not a flash kernel."""
+    model, samples = setup
+    padded = collate(samples)
+    rows = pack_lengths([len(s) for s in samples], SEQ_LEN)
+    flat = PackingCollator(SEQ_LEN, pad_id=1, attn_implementation="flash_attention_2")(
+        [[samples[i] for i in r] for r in rows]
+    )
+    assert flat.input_ids.shape[0] == 1 and flat.attention_mask is None
+    counts = TargetCounts.from_batches([flat], 2)
+    assert counts.counts.tolist() == TargetCounts.from_batches([padded], 2).counts.tolist()
+    model.zero_grad()
+    a = vla_loss(model, padded, counts)
+    a.loss.backward()
+    ref = grads(model)
+    model.zero_grad()
+    b = vla_loss(model, flat, counts)
+    b.loss.backward()
+    assert b.share.item() == pytest.approx(a.share.item(), rel=1e-5)
+    for name, g in grads(model).items():
+        torch.testing.assert_close(g, ref[name], rtol=1e-4, atol=1e-7, msg=name)
