@@ -530,6 +530,15 @@ class MixtureLoader:
         self.consumer_states = {int(k): v for k, v in state["consumers"].items()}
         self.samples, self.tokens = dict(state["samples"]), dict(state["tokens"])
 
+    @property
+    def epoch_draws(self) -> int:
+        """Draws (episodes, over all ranks) in one "epoch" of the mixture: the sum of its sources' sizes.
+
+        Sources are resampled at their weights, so an epoch is a unit of data volume, not one pass over each
+        source: per rank it is ``epoch_draws / world_size`` draws.
+        """
+        return sum(len(s) for s in self.sources)
+
     def realized_ratios(self) -> dict[str, float]:
         """Share of samples per embodiment in the batches consumed so far (this rank)."""
         total = sum(self.samples.values())

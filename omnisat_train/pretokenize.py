@@ -283,6 +283,13 @@ def tokenize_episodes(
     if spec.camera_views:
         if tok.frames is None:
             raise ValueError(f"embodiment {spec.name!r} has camera views but no VQ adapter was given")
+        sizes = {ep.frames.shape[2:4] for ep in episodes}
+        if len(sizes) > 1:
+            odd = next(ep for ep in episodes if ep.frames.shape[2:4] != episodes[0].frames.shape[2:4])
+            raise ValueError(
+                f"embodiment {spec.name!r}: episode {odd.episode_id} has {odd.frames.shape[2:4]} frames, "
+                f"{episodes[0].episode_id} has {episodes[0].frames.shape[2:4]}; resize to one size in the reader"
+            )
         images = np.stack(
             [
                 ep.frames[t, v]
@@ -341,6 +348,62 @@ class PretokenizeResult:
     seconds: float = 0.0
 
 
+def _norm_stats(spec: EmbodimentSpec, episodes: Sequence[Episode | SkippedEpisode], tok: Tokenizers, root: Path,
+                rank: int) -> NormStats:  # fmt: skip
+    """The dataset's own stats (computed once, kept at ``spec.norm_stats`` and with the shards), checked against
+    the tokenizer's. Every rank computes them when missing (deterministic, actions only: cheap); rank 0 writes."""
+    path = Path(spec.norm_stats) if spec.norm_stats else None
+    if path is not None and path.is_file():
+        stats = NormStats.load(path)
+        if stats.dim != spec.layout.dim:
+            raise ValueError(
+                f"{path}: stats for D={stats.dim}, embodiment {spec.name!r} has D={spec.layout.dim}"
+            )
+    else:
+        stats = dataset_norm_stats(episodes, spec)
+        if path is not None and rank == 0:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(path, stats.to_dict())
+    if hasattr(tok.action, "stats"):
+        check_stats_agree(stats, tok.action.stats[spec.name], spec.name)
+    if rank == 0:
+        atomic_write_json(root / "norm_stats.json", stats.to_dict())
+    return stats
+
+
+def _write_shard(
+    spec: EmbodimentSpec, tok: Tokenizers, root: Path, s: int, part: Sequence[Episode | SkippedEpisode],
+    episodes_per_shard: int, fingerprint: dict[str, str], *, vq_batch_size: int, store_actions: bool,
+) -> tuple[int, list[dict[str, str]]]:  # fmt: skip
+    """Tokenize and write shard ``s`` (tar, then its journal entry); returns (episodes written, skipped)."""
+    good, skipped = [], []
+    for ep in part:
+        reason = ep.reason if isinstance(ep, SkippedEpisode) else check_episode(ep, spec)
+        if reason is None:
+            good.append(ep)
+        else:
+            skipped.append({"episode_id": ep.episode_id, "reason": reason})
+            log.warning("skipping episode %s of %s: %s", ep.episode_id, spec.name, reason)
+    # A killed earlier run may have left this shard's temp files; only this process owns shard s now.
+    for stale in root.glob(f".{shard_name(s)}.*.tmp-*"):
+        stale.unlink(missing_ok=True)
+    records = tokenize_episodes(good, spec, tok, vq_batch_size=vq_batch_size, store_actions=store_actions)
+    index_of = {e.episode_id: s * episodes_per_shard + i for i, e in enumerate(part)}
+    entries = []
+    if records:
+        # Keys are the episode's global index: unique in the set, free of '.' and '/', stable across resumes.
+        write_shard(root / f"{shard_name(s)}.tar", [(f"e{index_of[r.episode_id]:09d}", r) for r in records])
+        entries = [{"episode_id": r.episode_id, **episode_token_counts(r)} for r in records]
+    atomic_write_json(root / f"{shard_name(s)}.json", {
+        "shard": f"{shard_name(s)}.tar" if records else None,
+        "index": s,
+        "fingerprint": fingerprint,
+        "episodes": entries,
+        "skipped": skipped,
+    })  # fmt: skip
+    return len(records), skipped
+
+
 def pretokenize_embodiment(
     spec: EmbodimentSpec,
     tok: Tokenizers,
@@ -376,25 +439,7 @@ def pretokenize_embodiment(
     if len(set(ids)) != len(ids):
         raise ValueError(f"embodiment {spec.name!r}: episode ids are not unique")
 
-    # Norm stats: the dataset's own (computed once, kept with the spec and the shards), checked against the
-    # tokenizer's. Every rank computes them (deterministic, actions only: cheap); rank 0 writes them.
-    stats_path = Path(spec.norm_stats) if spec.norm_stats else None
-    if stats_path is not None and stats_path.is_file():
-        stats = NormStats.load(stats_path)
-        if stats.dim != spec.layout.dim:
-            raise ValueError(
-                f"{stats_path}: stats for D={stats.dim}, embodiment {spec.name!r} has D={spec.layout.dim}"
-            )
-    else:
-        stats = dataset_norm_stats(episodes, spec)
-        if stats_path is not None and rank == 0:
-            stats_path.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_json(stats_path, stats.to_dict())
-    if hasattr(tok.action, "stats"):
-        check_stats_agree(stats, tok.action.stats[spec.name], spec.name)
-    if rank == 0:
-        atomic_write_json(root / "norm_stats.json", stats.to_dict())
-
+    _norm_stats(spec, episodes, tok, root, rank)
     fingerprint = tok.fingerprint(spec)
     result = PretokenizeResult(spec.name, root)
     mine = list(range(rank, -(-len(episodes) // episodes_per_shard), world_size))
@@ -422,35 +467,10 @@ def pretokenize_embodiment(
             result.shards_skipped_as_finished.append(s)
             bar.update(len(part))
             continue
-        good, skipped = [], []
-        for ep in part:
-            reason = ep.reason if isinstance(ep, SkippedEpisode) else check_episode(ep, spec)
-            if reason is None:
-                good.append(ep)
-            else:
-                skipped.append({"episode_id": ep.episode_id, "reason": reason})
-                log.warning("skipping episode %s of %s: %s", ep.episode_id, spec.name, reason)
-        # A killed earlier run may have left this shard's temp files; only this process owns shard s now.
-        for stale in root.glob(f".{shard_name(s)}.*.tmp-*"):
-            stale.unlink(missing_ok=True)
-        records = tokenize_episodes(good, spec, tok, vq_batch_size=vq_batch_size, store_actions=store_actions)
-        index_of = {e.episode_id: s * episodes_per_shard + i for i, e in enumerate(part)}
-        entries = []
-        if records:
-            # Keys are the episode's global index: unique in the set, free of '.' and '/', stable across resumes.
-            write_shard(
-                root / f"{shard_name(s)}.tar", [(f"e{index_of[r.episode_id]:09d}", r) for r in records]
-            )
-            entries = [{"episode_id": r.episode_id, **episode_token_counts(r)} for r in records]
-        atomic_write_json(journal, {
-            "shard": f"{shard_name(s)}.tar" if records else None,
-            "index": s,
-            "fingerprint": shard_fp,
-            "episodes": entries,
-            "skipped": skipped,
-        })  # fmt: skip
+        records, skipped = _write_shard(spec, tok, root, s, part, episodes_per_shard, shard_fp,
+                                        vq_batch_size=vq_batch_size, store_actions=store_actions)  # fmt: skip
         result.shards_done.append(s)
-        result.episodes_written += len(records)
+        result.episodes_written += records
         result.episodes_skipped += len(skipped)
         bar.update(len(part))
         bar.set_postfix(written=result.episodes_written, skipped=result.episodes_skipped)

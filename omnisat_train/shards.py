@@ -32,7 +32,7 @@ import json
 import os
 import re
 import tarfile
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -382,8 +382,3 @@ class ShardSet:
                 )
             yield from reader
             reader.close()
-
-
-def find_shard_sets(paths: Sequence[Path]) -> dict[Path, ShardSet]:
-    """The finalized shard sets that hold ``paths`` (tar files), keyed by folder."""
-    return {root: ShardSet.open(root) for root in sorted({Path(p).parent for p in paths})}
