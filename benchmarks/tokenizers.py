@@ -314,7 +314,12 @@ def markdown(records: list[dict], splits: dict[str, str], args: argparse.Namespa
         f"torch threads {__import__('torch').get_num_threads()}. MAE in normalized units (train 1st/99th percentile "
         "-> +-1, not clipped) over coded dims; `clip%` = test chunks outside a baseline's fitted range (clipped and "
         "reported; `MAE unclipped` leaves them out). Values/token = T*D/E[L] (the paper's R), steps/token = T/E[L]. "
-        f"Throughput at batch {THROUGHPUT_BATCH}, BPE included.",
+        f"Throughput at batch {THROUGHPUT_BATCH}, BPE included. Methods run: `{args.methods}`"
+        + (
+            f" (OmniSAT fitting steps: {args.omnisat_steps or (10 if args.quick else 300)})."
+            if "omnisat" in args.methods
+            else "."
+        ),
         "",
     ]
     for ds in dict.fromkeys(r["dataset"] for r in records):
