@@ -1,0 +1,520 @@
+"""Atomic checkpoints in lerobot's layout, exact resume, and the preemption flag.
+
+    <run>/checkpoints/
+        000500/
+            pretrained_model/            what inference needs: loads with from_pretrained, no pickle
+                config.json  model.safetensors (or shards + index)  generation_config.json
+                train_config.json        the resolved run config
+                omnisat_checkpoint.json  manifest: step, action tokenizer content hash, extra files
+                <extra files>            action vocab json, OmniSAT tokenizer dir, norm stats, ...
+            training_state/              what exact resume needs
+                progress.json            step, epoch, counters, wandb run id, world size
+                scheduler_state.json
+                optimizer_state.safetensors + optimizer_param_groups.json     (without DeepSpeed)
+                deepspeed/state/...      DeepSpeed engine shards: fp32 master weights, Adam moments (with it)
+                rng_state_rank{r}.safetensors      python, numpy, torch (and CUDA) generators of rank r
+                data_state_rank{r}.json            rank r's data-loader position
+        last -> 000500                   symlink, replaced atomically
+        .tmp-000600/                     a checkpoint being written (never a checkpoint until renamed)
+
+Every rank calls :func:`save_checkpoint` (ZeRO-3 gathers weights and DeepSpeed writes shards collectively).
+Everything is written under ``.tmp-<step>``; after a barrier rank 0 renames it to ``<step>`` -- the commit
+point -- then moves ``last`` and prunes old checkpoints. A crash at any moment leaves the previous checkpoint
+intact and nothing partial that :func:`find_latest_checkpoint` would pick.
+
+Under DeepSpeed the optimizer state is partitioned inside the engine, so the engine writes it
+(``engine.save_checkpoint``, what ``accelerator.save_state`` calls for DeepSpeed too; calling it directly avoids
+save_state's second copy of the weights and its pickled RNG files). Under ZeRO-3 the 16-bit weights for
+``pretrained_model/`` are gathered with ``accelerator.get_state_dict`` (needs
+``stage3_gather_16bit_weights_on_model_save: true``, set in launch/ds_zero3*.json).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+import shutil
+import signal
+import threading
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+CHECKPOINTS = "checkpoints"
+PRETRAINED_MODEL = "pretrained_model"
+TRAINING_STATE = "training_state"
+LAST = "last"
+MANIFEST = "omnisat_checkpoint.json"
+RUN_CONFIG = "train_config.json"
+#: Exit status after a signal-triggered checkpoint (EX_TEMPFAIL): launch/slurm_emu3_8b.sh requeues on it.
+PREEMPTED_EXIT_CODE = 75
+
+_STEP_DIR = re.compile(r"^\d{6,}$")
+_DS_TAG = "state"
+_RESERVED = {"config.json", "generation_config.json", "model.safetensors", "model.safetensors.index.json",
+             MANIFEST, RUN_CONFIG}  # fmt: skip
+
+
+@dataclass
+class TrainingProgress:
+    """Where the run is. ``step`` counts completed optimizer steps."""
+
+    step: int
+    """Optimizer steps completed (the checkpoint directory's number)."""
+    epoch: int = 0
+    """Current epoch of the data pipeline."""
+    samples_seen: int = 0
+    """Samples trained on, all ranks."""
+    tokens_seen: int = 0
+    """Real (non-padding) tokens trained on, all ranks."""
+    nonfinite_streak: int = 0
+    """NaN/inf steps in a row at the time of the checkpoint."""
+    nonfinite_total: int = 0
+    """NaN/inf steps skipped so far."""
+    wandb_run_id: str | None = None
+    """The wandb run to resume."""
+    data_state: dict[str, Any] = field(default_factory=dict)
+    """THIS rank's data-loader state dict (json-able); saved per rank."""
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Finding checkpoints
+
+
+def checkpoints_dir(run_dir: str | os.PathLike) -> Path:
+    return Path(run_dir) / CHECKPOINTS
+
+
+def list_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
+    """Complete checkpoints of a run, oldest first (temp and trash directories never match)."""
+    root = checkpoints_dir(run_dir)
+    if not root.is_dir():
+        return []
+    found = [p for p in root.iterdir() if _STEP_DIR.match(p.name) and p.is_dir() and not p.is_symlink()]
+    return sorted(
+        (p for p in found if (p / TRAINING_STATE / "progress.json").is_file()), key=lambda p: int(p.name)
+    )
+
+
+def find_latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
+    """The newest complete checkpoint of ``run_dir`` (for ``--resume``), or None if there is none yet."""
+    found = list_checkpoints(run_dir)
+    return found[-1] if found else None
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Saving
+
+
+def save_checkpoint(
+    run_dir: str | os.PathLike,
+    *,
+    accelerator: Any,
+    model: Any,
+    progress: TrainingProgress,
+    optimizer: Any = None,
+    scheduler: Any = None,
+    extra_files: Mapping[str, Any] | None = None,
+    run_config: Mapping[str, Any] | None = None,
+    action_tokenizer_hash: str | None = None,
+    keep_last: int | None = None,
+) -> Path:
+    """Write ``<run>/checkpoints/<step:06d>`` atomically; call on EVERY rank. Returns the checkpoint path.
+
+    ``extra_files`` go into ``pretrained_model/`` by name; a value is written according to its type: a path
+    (file or directory) is copied, a mapping/list is dumped as json, ``bytes`` are written as is, ``str`` as
+    UTF-8 text, and a callable is called with the destination path (e.g. ``tokenizer.save_pretrained``).
+    ``keep_last`` prunes older checkpoints once this one is complete.
+    """
+    root = checkpoints_dir(run_dir)
+    final = root / f"{progress.step:06d}"
+    tmp = root / f".tmp-{progress.step:06d}"
+    main = accelerator.is_main_process
+    _check_extra_names(extra_files or {})
+    if main:
+        root.mkdir(parents=True, exist_ok=True)
+        _remove_stale(root)
+        (tmp / PRETRAINED_MODEL).mkdir(parents=True)
+        (tmp / TRAINING_STATE).mkdir()
+    accelerator.wait_for_everyone()
+
+    # --- pretrained_model/: 16-bit weights gathered from all ranks under ZeRO-3 (a collective) ---------------
+    state_dict = accelerator.get_state_dict(model)
+    if main:
+        pretrained = tmp / PRETRAINED_MODEL
+        accelerator.unwrap_model(model).save_pretrained(
+            pretrained, state_dict=state_dict, safe_serialization=True
+        )
+        for name, value in (extra_files or {}).items():
+            _write_extra(pretrained / name, value)
+        if run_config is not None:
+            _write_json(pretrained / RUN_CONFIG, run_config)
+        _write_json(
+            pretrained / MANIFEST,
+            {
+                "format_version": 1,
+                "step": progress.step,
+                "action_tokenizer_content_hash": action_tokenizer_hash,
+                "extra_files": sorted(extra_files or {}),
+                "saved_at_unix": round(time.time(), 3),
+            },
+        )
+    del state_dict
+
+    # --- training_state/ ------------------------------------------------------------------------------------
+    state = tmp / TRAINING_STATE
+    rank = accelerator.process_index
+    if _is_deepspeed_engine(accelerator, model):
+        model.save_checkpoint(str(state / "deepspeed"), tag=_DS_TAG, save_latest=False)
+    elif main and optimizer is not None:
+        _save_optimizer(optimizer, state)
+    if main:
+        if scheduler is not None:
+            _write_json(state / "scheduler_state.json", _jsonable(scheduler.state_dict(), "scheduler state"))
+        meta = asdict(progress)
+        meta.pop("data_state")
+        meta.update(world_size=accelerator.num_processes, distributed_type=str(accelerator.distributed_type))
+        _write_json(state / "progress.json", meta)
+    save_rng_state(state / f"rng_state_rank{rank}.safetensors")
+    _write_json(state / f"data_state_rank{rank}.json", _jsonable(progress.data_state, "data_state"))
+
+    # --- commit ---------------------------------------------------------------------------------------------
+    accelerator.wait_for_everyone()
+    if main:
+        if final.exists():  # the same step saved again (e.g. preempted right after a scheduled save)
+            trash = root / f".trash-{final.name}-{os.getpid()}"
+            os.rename(final, trash)
+            os.rename(tmp, final)
+            shutil.rmtree(trash)
+        else:
+            os.rename(tmp, final)
+        _point_last(root, final.name)
+        if keep_last is not None:
+            prune_checkpoints(run_dir, keep_last)
+    accelerator.wait_for_everyone()
+    return final
+
+
+def prune_checkpoints(run_dir: str | os.PathLike, keep_last: int) -> list[Path]:
+    """Delete all but the newest ``keep_last`` checkpoints (renamed away first, so a half-deleted directory
+    is never mistaken for a checkpoint). Returns the deleted paths."""
+    if keep_last < 1:
+        raise ValueError(f"keep_last must be >= 1, got {keep_last}")
+    old = list_checkpoints(run_dir)[:-keep_last]
+    for path in old:
+        trash = path.with_name(f".trash-{path.name}-{os.getpid()}")
+        os.rename(path, trash)
+        shutil.rmtree(trash)
+    return old
+
+
+def _point_last(root: Path, name: str) -> None:
+    tmp_link = root / f".{LAST}.tmp-{os.getpid()}"
+    if tmp_link.is_symlink() or tmp_link.exists():
+        tmp_link.unlink()
+    os.symlink(name, tmp_link)  # relative: the run directory can move
+    os.replace(tmp_link, root / LAST)
+
+
+def _remove_stale(root: Path) -> None:
+    """Temp and trash directories left by a crashed save."""
+    for p in root.iterdir():
+        if p.name.startswith((".tmp-", ".trash-", f".{LAST}.tmp")):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+
+
+def _check_extra_names(extra: Mapping[str, Any]) -> None:
+    for name in extra:
+        parts = Path(name).parts
+        if not name or Path(name).is_absolute() or ".." in parts or name in _RESERVED:
+            raise ValueError(f"extra file name {name!r} must be a relative path inside pretrained_model/ and not "
+                             f"one of {sorted(_RESERVED)}")  # fmt: skip
+
+
+def _write_extra(dest: Path, value: Any) -> None:
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(value, os.PathLike):
+        src = Path(value)
+        if src.is_dir():
+            shutil.copytree(src, dest)
+        elif src.is_file():
+            shutil.copy2(src, dest)
+        else:
+            raise FileNotFoundError(f"extra file {dest.name}: source {src} does not exist")
+    elif isinstance(value, Mapping | list):
+        _write_json(dest, value)
+    elif isinstance(value, bytes):
+        dest.write_bytes(value)
+    elif isinstance(value, str):
+        dest.write_text(value)
+    elif callable(value):
+        value(dest)
+        if not dest.exists():
+            raise RuntimeError(f"extra file {dest.name}: the writer {value!r} created nothing at {dest}")
+    else:
+        raise TypeError(f"extra file {dest.name}: cannot write a {type(value).__name__}")
+
+
+def _write_json(path: Path, data: Any) -> None:
+    path.write_text(json.dumps(data, indent=2, sort_keys=True, allow_nan=False) + "\n")
+
+
+def _jsonable(data: Any, what: str) -> Any:
+    try:
+        return json.loads(json.dumps(data, allow_nan=False))
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"{what} must be json-able (numbers, strings, lists, dicts): {e}") from None
+
+
+def _is_deepspeed_engine(accelerator: Any, model: Any) -> bool:
+    if str(accelerator.distributed_type).split(".")[-1] != "DEEPSPEED":
+        return False
+    from deepspeed import DeepSpeedEngine
+
+    return isinstance(model, DeepSpeedEngine)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Optimizer state without pickle: tensors in safetensors, the rest in json (the lerobot way).
+
+
+def _save_optimizer(optimizer: Any, state_dir: Path) -> None:
+    sd = optimizer.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, Any] = {}
+    for idx, entry in sd["state"].items():
+        for key, value in entry.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"{idx}.{key}"] = value.detach().cpu().contiguous()
+            else:
+                scalars[f"{idx}.{key}"] = value
+    groups = []
+    for group in sd["param_groups"]:
+        tuples = sorted(k for k, v in group.items() if isinstance(v, tuple))
+        groups.append({**group, "__tuples__": tuples})
+    save_file(tensors, str(state_dir / "optimizer_state.safetensors"))
+    _write_json(state_dir / "optimizer_param_groups.json",
+                _jsonable({"param_groups": groups, "scalars": scalars}, "optimizer param groups"))  # fmt: skip
+
+
+def _load_optimizer(optimizer: Any, state_dir: Path) -> None:
+    tensors = load_file(str(state_dir / "optimizer_state.safetensors"))
+    meta = json.loads((state_dir / "optimizer_param_groups.json").read_text())
+    state: dict[int, dict[str, Any]] = {}
+    for flat, value in [*tensors.items(), *meta["scalars"].items()]:
+        idx, key = flat.split(".", 1)
+        state.setdefault(int(idx), {})[key] = value
+    groups = []
+    for group in meta["param_groups"]:
+        tuples = group.pop("__tuples__")
+        groups.append({k: (tuple(v) if k in tuples else v) for k, v in group.items()})
+    optimizer.load_state_dict({"state": state, "param_groups": groups})
+
+
+# --------------------------------------------------------------------------------------------------------------
+# RNG state without pickle
+
+
+def save_rng_state(path: str | os.PathLike) -> None:
+    """This process's python, numpy, torch (and CUDA) generator states, as one safetensors file."""
+    version, py_state, gauss = random.getstate()
+    name, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
+    tensors = {
+        "python": torch.tensor(py_state, dtype=torch.int64),
+        "numpy": torch.from_numpy(np_keys.astype(np.int64)),
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"cuda.{i}"] = s
+    metadata = {
+        "python_version": str(version),
+        "python_gauss": json.dumps(gauss),
+        "numpy_name": name,
+        "numpy_pos": str(np_pos),
+        "numpy_has_gauss": str(np_has_gauss),
+        "numpy_gauss": repr(float(np_gauss)),
+    }
+    save_file(tensors, str(path), metadata=metadata)
+
+
+def load_rng_state(path: str | os.PathLike) -> None:
+    """Restore what :func:`save_rng_state` wrote (CUDA states only where the device count matches)."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open is not a Mapping)
+    random.setstate(
+        (int(meta["python_version"]), tuple(tensors["python"].tolist()), json.loads(meta["python_gauss"]))
+    )
+    np.random.set_state((meta["numpy_name"], tensors["numpy"].numpy().astype(np.uint32), int(meta["numpy_pos"]),
+                         int(meta["numpy_has_gauss"]), float(meta["numpy_gauss"])))  # fmt: skip
+    torch.set_rng_state(tensors["torch"])
+    cuda = [
+        tensors[k] for k in sorted((k for k in tensors if k.startswith("cuda.")), key=lambda k: int(k[5:]))
+    ]
+    if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(cuda)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Loading
+
+
+def load_training_state(
+    checkpoint: str | os.PathLike,
+    *,
+    accelerator: Any,
+    model: Any,
+    optimizer: Any = None,
+    scheduler: Any = None,
+    restore_rng: bool = True,
+    allow_world_size_change: bool = False,
+) -> TrainingProgress:
+    """Restore weights, optimizer, scheduler, RNG and this rank's data state from a checkpoint written by
+    :func:`save_checkpoint`; call on every rank after ``accelerator.prepare``. Returns the progress to continue
+    from (its ``data_state`` is this rank's).
+
+    RNG and data-loader states are per rank, so a different world size is an error unless
+    ``allow_world_size_change`` (then both start fresh and the data position is approximate).
+    """
+    checkpoint = Path(checkpoint)
+    state = checkpoint / TRAINING_STATE
+    if not (state / "progress.json").is_file():
+        raise FileNotFoundError(
+            f"{checkpoint} is not a complete checkpoint (no {TRAINING_STATE}/progress.json)"
+        )
+    meta = json.loads((state / "progress.json").read_text())
+    saved_world = meta.pop("world_size")
+    meta.pop("distributed_type")
+    same_world = saved_world == accelerator.num_processes
+    if not same_world and not allow_world_size_change:
+        raise ValueError(
+            f"{checkpoint} was written by {saved_world} process(es), this run has {accelerator.num_processes}; "
+            "per-rank RNG and data-loader states cannot be matched (pass allow_world_size_change=True to resume "
+            "weights and optimizer only)"
+        )
+
+    if _is_deepspeed_engine(accelerator, model):
+        path, _ = model.load_checkpoint(
+            str(state / "deepspeed"), tag=_DS_TAG, load_module_strict=True, load_optimizer_states=True,
+            load_lr_scheduler_states=False,
+        )  # fmt: skip
+        if path is None:
+            raise FileNotFoundError(f"DeepSpeed found no engine state under {state / 'deepspeed'}")
+    else:
+        load_pretrained_weights(accelerator.unwrap_model(model), checkpoint / PRETRAINED_MODEL)
+        if optimizer is not None:
+            _load_optimizer(optimizer, state)
+    if scheduler is not None:
+        scheduler.load_state_dict(json.loads((state / "scheduler_state.json").read_text()))
+
+    rank = accelerator.process_index
+    data_state: dict[str, Any] = {}
+    if same_world:
+        if restore_rng:
+            load_rng_state(state / f"rng_state_rank{rank}.safetensors")
+        data_state = json.loads((state / f"data_state_rank{rank}.json").read_text())
+    return TrainingProgress(**meta, data_state=data_state)
+
+
+def load_pretrained_weights(module: torch.nn.Module, directory: str | os.PathLike) -> None:
+    """Load ``save_pretrained`` safetensors (one file or shards + index) into ``module`` in place, strictly:
+    every key must match, except parameters tied to (sharing storage with) a loaded one."""
+    directory = Path(directory)
+    index = directory / "model.safetensors.index.json"
+    if index.is_file():
+        files = sorted(set(json.loads(index.read_text())["weight_map"].values()))
+    elif (directory / "model.safetensors").is_file():
+        files = ["model.safetensors"]
+    else:
+        raise FileNotFoundError(f"no safetensors weights in {directory}")
+    loaded: dict[str, torch.Tensor] = {}
+    for name in files:
+        loaded.update(load_file(str(directory / name)))
+    missing, unexpected = module.load_state_dict(loaded, strict=False)
+    own = module.state_dict()
+    loaded_ptrs = {own[k].data_ptr() for k in loaded if k in own}
+    untied = [k for k in missing if own[k].data_ptr() not in loaded_ptrs]
+    if untied or unexpected:
+        raise KeyError(
+            f"weights in {directory} do not match the model: missing {untied}, unexpected {unexpected}"
+        )
+
+
+def read_manifest(checkpoint: str | os.PathLike) -> dict[str, Any]:
+    """The ``pretrained_model/omnisat_checkpoint.json`` manifest of a checkpoint."""
+    return json.loads((Path(checkpoint) / PRETRAINED_MODEL / MANIFEST).read_text())
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Preemption
+
+
+class PreemptionHandler:
+    """Turns SIGTERM / SIGUSR1 (what Slurm sends before a time limit or preemption) into a flag the loop checks
+    at a step boundary: write a checkpoint, exit with :data:`PREEMPTED_EXIT_CODE`.
+
+        with PreemptionHandler() as preempt:
+            for step in ...:
+                train_step(...)
+                if preempt.should_stop(accelerator):   # all ranks agree, so they stop on the same step
+                    save_checkpoint(...); raise SystemExit(PREEMPTED_EXIT_CODE)
+
+    The handler only sets attributes (nothing else is safe inside a signal handler); previous handlers come back
+    on exit. Install it in the main thread.
+    """
+
+    def __init__(self, signals: Iterable[int] = (signal.SIGTERM, signal.SIGUSR1)) -> None:
+        self.signals = tuple(signals)
+        self.received: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    @property
+    def requested(self) -> bool:
+        return self.received is not None
+
+    @property
+    def signal_name(self) -> str | None:
+        return signal.Signals(self.received).name if self.received is not None else None
+
+    def install(self) -> PreemptionHandler:
+        if threading.current_thread() is not threading.main_thread():
+            raise RuntimeError("PreemptionHandler must be installed from the main thread")
+        for sig in self.signals:
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def uninstall(self) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+        self._previous.clear()
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.received is None:
+            self.received = signum
+
+    def should_stop(self, accelerator: Any = None) -> bool:
+        """True if any rank got a signal (one tiny all-reduce when there are several ranks)."""
+        if accelerator is None or accelerator.num_processes == 1:
+            return self.requested
+        flag = torch.tensor(float(self.requested), device=accelerator.device)
+        return bool(accelerator.reduce(flag, reduction="sum").item() > 0)
+
+    def __enter__(self) -> PreemptionHandler:
+        return self.install()
+
+    def __exit__(self, *exc: object) -> None:
+        self.uninstall()
