@@ -351,7 +351,8 @@ class RecipeConfig:
     """Run directory name under ``output_dir``; None uses the recipe name."""
     resume: bool = False
     """Continue from the latest complete checkpoint of the run directory (exact: weights, optimizer,
-    scheduler, RNG, data position, wandb run)."""
+    scheduler, RNG, data position, wandb run); a fresh start if there is none yet, so a first run and a requeued
+    one use the same command."""
     resume_from: str | None = None
     """Continue from this checkpoint directory instead (implies resume)."""
 
