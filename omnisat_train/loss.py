@@ -223,12 +223,16 @@ def vla_loss(
         ce_sum.index_add_(0, gc, ce.detach().double())
         correct.index_add_(0, gc, (pred == tc).long())
 
-    count = torch.bincount(group, minlength=2 * num_emb).view(2, num_emb)
+    count = torch.bincount(group, minlength=2 * num_emb).view(2, num_emb).cpu()
+    if (count > step_counts.counts).any():
+        raise ValueError(
+            "step_counts do not include this micro-batch (count them over all of the step's batches)"
+        )
     return LossOutput(
         loss=total * grad_divisor,
         share=total.detach(),
         ce_sum=ce_sum.view(2, num_emb).cpu(),
-        count=count.cpu(),
+        count=count,
         act_correct=correct.view(2, num_emb)[1].cpu(),
     )
 

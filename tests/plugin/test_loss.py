@@ -212,6 +212,8 @@ def test_weights_and_bad_input(setup):
         TargetCounts.from_batches([batch], 1)
     with pytest.raises(ValueError, match="weights"):
         LossConfig(lambda_vis=0.0, lambda_act=0.0)
+    with pytest.raises(ValueError, match="do not include this micro-batch"):
+        vla_loss(model, batch, TargetCounts.from_batches([collate(samples[:2])], 2))
     # λ_vis = 0: only the action terms remain, still averaged over the two embodiments.
     with torch.no_grad():
         out = vla_loss(model, batch, counts, LossConfig(lambda_vis=0.0))
