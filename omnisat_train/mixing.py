@@ -453,6 +453,7 @@ class MixtureLoader:
         expect_content_hash: str | None = None,
         log_every: int = 0,
         prefetch_factor: int = 4,
+        sources: Sequence[SourceIndex] | None = None,
     ) -> None:
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is not in [0, world_size={world_size})")
@@ -462,8 +463,17 @@ class MixtureLoader:
         self.batch_size, self.packing = batch_size, packing
         self.log_every, self.prefetch_factor = log_every, prefetch_factor
         self.roles = max(num_workers, 1)
-        # Index the shards once here; workers get a pickled copy (readers reopen files per process).
-        self.sources = [SourceIndex(s, self.data_root) for s in self.mixture.sources]
+        # Index the shards once here; workers get a pickled copy (readers reopen files per process). ``sources``
+        # (one per mixture row, e.g. a training split without held-back episodes) replaces the full indexes.
+        if sources is not None and len(sources) != len(self.mixture.sources):
+            raise ValueError(
+                f"{len(sources)} sources for the {len(self.mixture.sources)} rows of the mixture"
+            )
+        self.sources = (
+            list(sources)
+            if sources is not None
+            else [SourceIndex(s, self.data_root) for s in self.mixture.sources]
+        )
         self.content_hash = MixtureStream(self.mixture, self.data_root, sources=self.sources,
                                           expect_content_hash=expect_content_hash).content_hash  # fmt: skip
         self.batches_seen = 0
