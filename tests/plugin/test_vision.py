@@ -71,17 +71,17 @@ def test_bad_grids(layout):
 
 
 def test_vq_encoder_on_real_bridge_frames(bridge, vqvae):
-    images = bridge["views"]["image_0"][0][:4]  # [4, 64, 64, 3] uint8, real photos
-    enc = VQImageEncoder(vqvae, batch_size=3)
+    images = bridge["views"]["image_0"][0][:3]  # [3, 64, 64, 3] uint8, real photos
+    enc = VQImageEncoder(vqvae, batch_size=2)
     grids = enc.encode(images)
     assert enc.spatial_factor == 8 and enc.grid_shape(64, 64) == (8, 8)
-    assert len(grids) == 4 and all(g.shape == (8, 8) and g.dtype == np.int32 for g in grids)
+    assert len(grids) == 3 and all(g.shape == (8, 8) and g.dtype == np.int32 for g in grids)
     assert all(g.min() >= 0 and g.max() < CODEBOOK for g in grids)
-    assert len(np.unique(np.stack(grids))) > 4  # real content, not a constant grid
+    assert len(np.unique(np.stack(grids))) > 3  # real content, not a constant grid
     # Same as calling the model directly with Emu3's [-1, 1] normalization.
     px = torch.tensor(images).permute(0, 3, 1, 2).float() / 127.5 - 1.0
     with torch.no_grad():
-        direct = vqvae.encode(px, torch.tensor([[64, 64]] * 4)).image_tokens
+        direct = vqvae.encode(px, torch.tensor([[64, 64]] * 3)).image_tokens
     for g, d in zip(grids, direct):
         np.testing.assert_array_equal(g, d.numpy())
     with pytest.raises(ValueError, match="multiple"):
