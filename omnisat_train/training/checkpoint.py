@@ -20,7 +20,7 @@
 Every rank calls :func:`save_checkpoint` (ZeRO-3 gathers weights and DeepSpeed writes shards collectively).
 Everything is written under ``.tmp-<step>``; after a barrier rank 0 renames it to ``<step>`` -- the commit
 point -- then moves ``last`` and prunes old checkpoints. A crash at any moment leaves the previous checkpoint
-intact and nothing partial that :func:`find_latest_checkpoint` would pick.
+intact and nothing partial that :func:`find_latest_checkpoint` would pick; the next save cleans up.
 
 Under DeepSpeed the optimizer state is partitioned inside the engine, so the engine writes it
 (``engine.save_checkpoint``, what ``accelerator.save_state`` calls for DeepSpeed too; calling it directly avoids
@@ -150,9 +150,8 @@ def save_checkpoint(
     state_dict = accelerator.get_state_dict(model)
     if main:
         pretrained = tmp / PRETRAINED_MODEL
-        accelerator.unwrap_model(model).save_pretrained(
-            pretrained, state_dict=state_dict, safe_serialization=True
-        )
+        # safetensors: the only format of transformers 5 and the default since 4.35.
+        accelerator.unwrap_model(model).save_pretrained(pretrained, state_dict=state_dict)
         for name, value in (extra_files or {}).items():
             _write_extra(pretrained / name, value)
         if run_config is not None:
@@ -190,10 +189,12 @@ def save_checkpoint(
     accelerator.wait_for_everyone()
     if main:
         if final.exists():  # the same step saved again (e.g. preempted right after a scheduled save)
-            trash = root / f".trash-{final.name}-{os.getpid()}"
-            os.rename(final, trash)
+            # Two renames, not one: a crash between them leaves .replaced-<step> whole, and the next save
+            # puts it back (_remove_stale) instead of losing the step.
+            replaced = root / f".replaced-{final.name}"
+            os.rename(final, replaced)
             os.rename(tmp, final)
-            shutil.rmtree(trash)
+            shutil.rmtree(replaced)
         else:
             os.rename(tmp, final)
         _point_last(root, final.name)
@@ -210,7 +211,7 @@ def prune_checkpoints(run_dir: str | os.PathLike, keep_last: int) -> list[Path]:
         raise ValueError(f"keep_last must be >= 1, got {keep_last}")
     old = list_checkpoints(run_dir)[:-keep_last]
     for path in old:
-        trash = path.with_name(f".trash-{path.name}-{os.getpid()}")
+        trash = path.with_name(f".pruned-{path.name}")
         os.rename(path, trash)
         shutil.rmtree(trash)
     return old
@@ -225,9 +226,12 @@ def _point_last(root: Path, name: str) -> None:
 
 
 def _remove_stale(root: Path) -> None:
-    """Temp and trash directories left by a crashed save."""
+    """Clean up after a crashed save: partial temp dirs and half-deleted pruned checkpoints go; a replaced
+    checkpoint whose replacement never landed comes back (it was renamed whole)."""
     for p in root.iterdir():
-        if p.name.startswith((".tmp-", ".trash-", f".{LAST}.tmp")):
+        if p.name.startswith(".replaced-") and not (root / p.name.removeprefix(".replaced-")).exists():
+            os.rename(p, root / p.name.removeprefix(".replaced-"))
+        elif p.name.startswith((".tmp-", ".pruned-", ".replaced-", f".{LAST}.tmp")):
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)
             else:

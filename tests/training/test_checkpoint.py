@@ -177,6 +177,12 @@ def test_keep_last_prunes_and_resaving_a_step_replaces_it(tmp_path, accelerator)
         == 4
     )
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000003", "000004", "last"]
+    # A crash between the two renames of a replacement: the old copy was moved aside whole, so the next save
+    # puts it back instead of losing the step.
+    os.rename(again, run / "checkpoints" / ".replaced-000004")
+    assert find_latest_checkpoint(run).name == "000003"
+    save(run, accelerator, model, optimizer, scheduler, step=5, keep_last=2)
+    assert [p.name for p in list_checkpoints(run)] == ["000004", "000005"]
 
 
 def test_bad_inputs_are_clear_errors(tmp_path, accelerator):
