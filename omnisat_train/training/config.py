@@ -237,22 +237,42 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Weights of the per-type losses: ``L = λ_act·L_act + λ_vis·L_vis``."""
+    """The loss: ``L = λ_act·L_act + λ_vis·L_vis``, each a mean over embodiments of per-embodiment token means
+    (``omnisat_train.loss.vla_loss``). :meth:`core` and :meth:`sample_targets` hand it to the plugin core."""
 
     lambda_act: float = 1.0
     """Weight of the action-token loss."""
     lambda_vis: float = 0.3
     """Weight of the visual-token (world-model) loss."""
     vision_loss_off: tuple[str, ...] = ()
-    """Embodiments whose visual tokens get no loss (their λ_vis is 0); every other embodiment uses lambda_vis."""
+    """Embodiments whose visual tokens are context only, never targets; every other embodiment has L_vis."""
+    chunk_size: int = 2048
+    """Target positions per cross-entropy chunk: bounds the live fp32 logits to chunk_size × vocab (1.5 GB at
+    Emu3's 184k vocabulary), instead of 6 GB for a full 8k row."""
+    recompute_logits: bool = True
+    """Recompute each chunk's logits in backward instead of keeping them."""
 
     def __post_init__(self) -> None:
         _check(self.lambda_act >= 0 and self.lambda_vis >= 0, "loss weights must be >= 0")
         _check(self.lambda_act + self.lambda_vis > 0, "loss.lambda_act and loss.lambda_vis are both 0")
+        _check(self.chunk_size >= 1, "loss.chunk_size must be >= 1")
 
-    def vision_weight(self, embodiment: str) -> float:
-        """λ_vis for ``embodiment`` (0 where its vision loss is switched off)."""
-        return 0.0 if embodiment in self.vision_loss_off else self.lambda_vis
+    def core(self) -> Any:
+        """The plugin core's ``omnisat_train.loss.LossConfig``."""
+        from omnisat_train.loss import LossConfig as CoreLossConfig
+
+        return CoreLossConfig(
+            lambda_vis=self.lambda_vis,
+            lambda_act=self.lambda_act,
+            chunk_size=self.chunk_size,
+            recompute_logits=self.recompute_logits,
+        )
+
+    def sample_targets(self) -> dict[str, Any]:
+        """``SampleConfig.targets``: the embodiments whose vision loss is switched off."""
+        from omnisat_train.sequence import Targets
+
+        return {embodiment: Targets(vision=False) for embodiment in self.vision_loss_off}
 
 
 @dataclass(frozen=True)

@@ -80,7 +80,6 @@ def test_cli_overrides_convert_to_field_types():
     assert cfg.train.betas == (0.9, 0.999)
     assert cfg.train.max_steps is None and cfg.train.clip_grad_norm == 0.5
     assert cfg.loss.vision_loss_off == ("human_hand", "puma")
-    assert cfg.loss.vision_weight("puma") == 0.0 and cfg.loss.vision_weight("robosuite") == 0.3
     assert cfg.model.gradient_checkpointing is False
     assert cfg.logging.wandb_mode == "disabled"
     assert cfg.resume is True and cfg.resuming
@@ -183,3 +182,14 @@ def test_run_dir_and_cross_field_checks():
         parse_cli(["--data.seq_len", "4096"])
     kwargs = get_config("cpu_smoke").model.text_config_kwargs()
     assert kwargs["attention_dropout"] == 0.0 and kwargs["num_hidden_layers"] == 2
+
+
+def test_loss_config_hands_over_to_the_plugin_core():
+    from omnisat_train.loss import LossConfig as CoreLossConfig
+    from omnisat_train.sequence import Targets
+
+    # The recipe's defaults are the core's (the paper's λ): they cannot drift apart unnoticed.
+    assert get_config("emu3_8b").loss.core() == CoreLossConfig()
+    loss = parse_cli(["--loss.vision_loss_off", "human_hand", "--loss.lambda_vis", "0.5"]).loss
+    assert loss.core().lambda_vis == 0.5
+    assert loss.sample_targets() == {"human_hand": Targets(vision=False)}
