@@ -88,6 +88,38 @@ def as_chunk_list(
     return out
 
 
+def as_chunk_batches(
+    chunks: ChunkInput, dim: int, *, what: str = "chunks"
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Like :func:`as_chunk_list`, grouped by length: ``[(row indices, [b, T, D] float32)]``.
+
+    A ``[B, T, D]`` array is validated in one vectorized pass (no per-chunk Python work).
+    """
+    if isinstance(chunks, torch.Tensor):
+        if not torch.is_floating_point(chunks):
+            raise TokenizerInputError(f"{what}: dtype {chunks.dtype} is not floating point")
+        chunks = chunks.detach().to("cpu", torch.float32).numpy()
+    if (
+        isinstance(chunks, np.ndarray)
+        and chunks.ndim == 3
+        and len(chunks)
+        and chunks.shape[2] == dim
+        and chunks.shape[1] >= 2
+    ):
+        if not np.issubdtype(chunks.dtype, np.floating):
+            raise TokenizerInputError(f"{what}: dtype {chunks.dtype} is not floating point")
+        x = chunks.astype(np.float32, copy=False)
+        finite = np.isfinite(x)
+        if not finite.all():
+            return [(np.arange(len(x)), np.stack(as_chunk_list(x, dim, what=what)))]  # the per-chunk message
+        return [(np.arange(len(x)), x)]
+    items = as_chunk_list(chunks, dim, what=what)
+    by_len: dict[int, list[int]] = {}
+    for i, c in enumerate(items):
+        by_len.setdefault(len(c), []).append(i)
+    return [(np.array(rows), np.stack([items[i] for i in rows])) for _, rows in sorted(by_len.items())]
+
+
 @runtime_checkable
 class ActionTokenizer(Protocol):
     """The small interface shared by OmniSAT and the baselines."""

@@ -23,7 +23,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from .base import ChunkInput, DecodeResult, TokenizerInputError, as_chunk_list
+from .base import ChunkInput, DecodeResult, TokenizerInputError, as_chunk_batches, as_chunk_list
 from .bpe import CodeBPE
 from .bspline import BSpline
 from .config import OmniSATConfig
@@ -201,14 +201,9 @@ class OmniSATTokenizer:
     ) -> list[tuple[np.ndarray, torch.Tensor]]:
         """Validate, normalize and group chunks by length: [(row indices, [b, T, D] tensor)]."""
         lay, st = self.layouts[embodiment], self.stats[embodiment]
-        items = as_chunk_list(chunks, lay.dim)
-        by_len: dict[int, list[int]] = {}
-        for i, c in enumerate(items):
-            by_len.setdefault(len(c), []).append(i)
         out = []
-        for _, rows in sorted(by_len.items()):
-            x = np.stack([items[i] for i in rows])
-            out.append((np.array(rows), torch.from_numpy(st.normalize(x)).to(self.device)))
+        for rows, x in as_chunk_batches(chunks, lay.dim):
+            out.append((rows, torch.from_numpy(st.normalize(x)).to(self.device)))
         return out
 
     def control_points(self, x_norm: torch.Tensor, embodiment: str) -> dict[str, torch.Tensor]:

@@ -139,17 +139,23 @@ class ResidualVQ(nn.Module):
         return out
 
     # -- training -------------------------------------------------------------------------------------------
-    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    def forward(
+        self, x: torch.Tensor, with_dropped: bool = True, generator: torch.Generator | None = None
+    ) -> dict[str, torch.Tensor]:
         """Quantize ``[M, dim]``. In training mode also updates the EMA codebooks (from the full path).
 
         Returns ``quantized`` (straight-through, all levels), ``dropped`` (straight-through, with each level skipped
-        independently with p = ``layer_dropout`` in training; equal to ``quantized`` in eval), ``codes [M, L]`` and
-        ``commit_loss`` (MSE between the input and its detached quantization).
+        independently with p = ``layer_dropout`` in training; equal to ``quantized`` in eval or when
+        ``with_dropped=False``, which skips its cost), ``codes [M, L]`` and ``commit_loss`` (MSE between the
+        input and its detached quantization).
         """
         _check_finite(x, "ResidualVQ.forward")
         codes = self.encode(x.detach())
         q_full = self.decode(codes).to(x.dtype)
-        if self.training:
+        if self.training and not with_dropped:
+            self._ema_update(x.detach().float(), codes)
+            q_drop = q_full
+        elif self.training:
             keep = torch.rand(codes.shape, generator=generator, device=codes.device) >= self.layer_dropout
             # Re-quantize with dropout: a skipped level passes its residual on, so later levels learn to cover it.
             residual = x.detach()

@@ -109,13 +109,17 @@ def _group_items(
 
 
 def _step_losses(
-    tok: OmniSATTokenizer, batch: dict[str, torch.Tensor], cfg: OmniSATConfig
+    tok: OmniSATTokenizer, batch: dict[str, torch.Tensor], cfg: OmniSATConfig, with_dropped: bool = True
 ) -> dict[str, torch.Tensor]:
-    """L_recon + λ1·L_com + λ2·L_drop, averaged over groups; L_recon/L_drop include the trajectory term."""
+    """L_recon + λ1·L_com + λ2·L_drop, averaged over groups; L_recon/L_drop include the trajectory term.
+
+    ``with_dropped=False`` skips the layer-dropout path (L_drop then equals L_recon): with the identity encoder
+    nothing learns from it, so fitting computes it on logging steps only.
+    """
     terms = defaultdict(list)
     for g, (ctrl, traj) in _group_items(tok, batch).items():
         spline = tok.splines[g]
-        out = tok.quantizers[g](tok.encoders[g](ctrl))
+        out = tok.quantizers[g](tok.encoders[g](ctrl), with_dropped=with_dropped)
         ctrl_hat, ctrl_drop = tok.decoders[g](out["quantized"]), tok.decoders[g](out["dropped"])
         t = traj.shape[1]
         traj_hat = spline.evaluate(ctrl_hat[:, None], t)[:, :, 0]
@@ -208,12 +212,14 @@ def fit_tokenizer(
         bar = tqdm(range(steps), desc="fit OmniSAT", disable=not progress, dynamic_ncols=True)
         for step in bar:
             t = lens[step % len(lens)]
-            losses = _step_losses(tok, _draw(train, weights, cfg.batch_size, t, rng, cfg.device), cfg)
+            log_step = step % 10 == 0 or step == steps - 1
+            batch = _draw(train, weights, cfg.batch_size, t, rng, cfg.device)
+            losses = _step_losses(tok, batch, cfg, with_dropped=opt is not None or log_step)
             if opt is not None:
                 opt.zero_grad(set_to_none=True)
                 losses["loss"].backward()
                 opt.step()
-            if step % 10 == 0 or step == steps - 1:
+            if log_step:
                 rec = {k: float(v.detach()) for k, v in losses.items()}
                 history.append({"step": step, **rec})
                 bar.set_postfix(loss=f"{rec['loss']:.2e}")
