@@ -317,7 +317,7 @@ class Packing:
     """Rows per micro-batch."""
     episodes_per_round: int = 256
     """Draws packed together: a larger round packs tighter; a resume re-reads at most one round."""
-    strategy: str = "bfd"
+    strategy: str = "auto"
     """``pack_lengths`` strategy (bfd, subset_sum, auto)."""
 
 
