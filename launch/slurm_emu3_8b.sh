@@ -20,8 +20,8 @@
 set -euo pipefail
 cd "${SLURM_SUBMIT_DIR:?submit with sbatch from the repository root}"
 
-ZERO=${ZERO:-3}
-MASTER_ADDR=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
+export ZERO=${ZERO:-3}
+MASTER_ADDR=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | sed -n 1p)  # sed reads all: no SIGPIPE under pipefail
 export MASTER_ADDR MASTER_PORT=${MASTER_PORT:-29500}
 export OMP_NUM_THREADS=${SLURM_CPUS_PER_TASK:-8}
 # Compute nodes often have no internet: log offline, `wandb sync runs/emu3_8b/wandb/offline-run-*` from a login node.
