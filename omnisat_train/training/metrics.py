@@ -305,12 +305,15 @@ class MetricsLogger:
         os.replace(tmp, self.jsonl_path)
 
 
-def _scalar(key: str, value: Any) -> float:
-    if hasattr(value, "item") and getattr(value, "numel", lambda: getattr(value, "size", 1))() == 1:
-        value = value.item()
+def _scalar(key: str, value: Any) -> float | int:
+    if hasattr(value, "item"):  # torch tensors, numpy scalars and 0-d arrays
+        try:
+            value = value.item()
+        except (ValueError, RuntimeError) as e:
+            raise TypeError(f"metric {key!r}: expected one number, got {type(value).__name__}: {e}") from None
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise TypeError(f"metric {key!r}: expected a number, got {type(value).__name__} ({value!r})")
-    return float(value) if isinstance(value, float) else value
+    return value
 
 
 def _new_run_id() -> str:

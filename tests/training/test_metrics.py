@@ -117,8 +117,12 @@ def test_metric_names_must_have_a_known_section(tmp_path):
     for bad in ("loss", "lr", "misc/x", "loss/act/two words", "loss//x"):
         with pytest.raises(ValueError, match="must look like"):
             check_metric_name(bad)
+    logger = MetricsLogger(tmp_path, mode="disabled")
     with pytest.raises(TypeError, match="expected a number"):
-        MetricsLogger(tmp_path, mode="disabled").log({"loss/total": "high"}, step=0)
+        logger.log({"loss/total": "high"}, step=0)
+    with pytest.raises(TypeError, match="expected one number"):
+        logger.log({"loss/total": torch.ones(2)}, step=0)
+    logger.finish()
 
 
 def test_wandb_mode_resolution():
