@@ -1,0 +1,316 @@
+"""The data side of a training run: where the shards come from, the held-back split, and each rank's loader.
+
+Three questions, answered once per run and the same way on every rank:
+
+1. **Which shards?** A pretokenized dataset (``data.shard_dir`` holding one shard set per embodiment), or the
+   bundled smoke data (``data.build_smoke_data``): :func:`omnisat_train.smoke.build_smoke_shards` builds it with its
+   own OmniSAT tokenizer, and a run with *another* action tokenizer (FAST, BEAST, binning, another OmniSAT fit)
+   gets its own shards from the same episodes, text tokenizer and VQ model, under
+   ``<shard_dir>/tokenized/<content_hash>/`` (built once, reused after). Action ids never meet a model trained
+   with another tokenizer: the loader checks every shard set's content hash.
+2. **Which episodes are held back?** Per embodiment, the ``eval.holdout_episodes`` episodes whose
+   ``sha256("<embodiment>/<episode_id>")`` is smallest: stable across runs, world sizes and shard layouts, and
+   independent of the mixture's order. The training streams never see them (:class:`TrainSplit`).
+3. **How long is an epoch?** The training split's tokens divided by the row capacity of one optimizer step
+   (:func:`estimate_steps_per_epoch`), from the shard journals' token counts, without reading a sample.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from omnisat_train.mixing import Mixture, SourceIndex, load_mixture
+from omnisat_train.records import TokenizedEpisode
+from omnisat_train.shards import ShardFormatError, ShardSet, atomic_write_json
+
+log = logging.getLogger(__name__)
+
+#: Shards of the smoke episodes made with a non-default action tokenizer: ``<smoke root>/tokenized/<hash>/``.
+TOKENIZED_DIR = "tokenized"
+_DONE = "done.json"
+
+
+# --------------------------------------------------------------------------------------------- action tokenizers
+
+
+def load_action_tokenizer(path: str | Path) -> Any:
+    """A saved action tokenizer of any kind: OmniSAT, or a baseline (FAST, BEAST, binning) by its ``kind``."""
+    from omnisat_train.baselines import BEASTTokenizer, BinningTokenizer, FASTTokenizer
+    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
+
+    path = Path(path)
+    config = path / "tokenizer_config.json"
+    if not config.is_file():
+        raise FileNotFoundError(f"{path}: no tokenizer_config.json (not a saved action tokenizer)")
+    kind = json.loads(config.read_text()).get("kind")
+    baselines = {cls.kind: cls for cls in (FASTTokenizer, BEASTTokenizer, BinningTokenizer)}
+    if kind is None:
+        return OmniSATTokenizer.from_pretrained(path)
+    if kind not in baselines:
+        raise ValueError(f"{path}: unknown action tokenizer kind {kind!r} (omnisat, {', '.join(baselines)})")
+    return baselines[kind].from_pretrained(path)
+
+
+# --------------------------------------------------------------------------------------------- the shards
+
+
+@dataclass
+class RunData:
+    """What the loop needs from the data side (identical on every rank)."""
+
+    data_root: Path
+    """``data_root`` of the mixture: one shard set per embodiment below it."""
+    mixture: Mixture
+    """The mixture table."""
+    action_tokenizer: Any
+    """The action tokenizer the shards' action ids come from (its ``content_hash`` is checked on read)."""
+    text_tokenizer: Any
+    """HF text tokenizer of the instructions (ids = the model's base vocabulary)."""
+    codebook_size: int
+    """VQ codes per image token grid (the model's visual tokens)."""
+    norm_stats: dict[str, Path] = field(default_factory=dict)
+    """Per embodiment, the dataset's ``norm_stats.json`` (copied into every checkpoint)."""
+
+
+def prepare_data(
+    *,
+    shard_dir: str | Path,
+    mixture: str,
+    build_smoke_data: bool,
+    action_tokenizer: Any = None,
+    action_tokenizer_path: str | Path | None = None,
+    text_tokenizer_path: str | Path | None = None,
+    codebook_size: int | None = None,
+) -> RunData:
+    """Locate (or, for the smoke data, build) the run's shards and tokenizers. Call on the main process first
+    (``accelerator.main_process_first()``): builds are written atomically and reused by the other ranks.
+
+    ``action_tokenizer`` (an object) wins over ``action_tokenizer_path``; for a pretokenized dataset one of them
+    is required, and ``text_tokenizer_path`` too (an Emu3 checkpoint directory holds its tokenizer).
+    """
+    from transformers import AutoTokenizer
+
+    mix = load_mixture(mixture)
+    if action_tokenizer is None and action_tokenizer_path is not None:
+        action_tokenizer = load_action_tokenizer(action_tokenizer_path)
+    if build_smoke_data:
+        embodiments = sorted({src.embodiment for src in mix.sources})
+        root, action_tokenizer, text_dir, codebook = smoke_shards(shard_dir, action_tokenizer, embodiments)
+    else:
+        if action_tokenizer is None:
+            raise ValueError(
+                "a pretokenized dataset needs its action tokenizer: set action_tokenizer.path (the tokenizer the "
+                "shards were made with) or pass action_tokenizer="
+            )
+        if text_tokenizer_path is None:
+            raise ValueError("a pretokenized dataset needs a text tokenizer (model.path holds Emu3's)")
+        from omnisat_train.vision import EMU3_CODEBOOK_SIZE
+
+        root, text_dir = Path(shard_dir), Path(text_tokenizer_path)
+        codebook = codebook_size or EMU3_CODEBOOK_SIZE
+    norm_stats = {}
+    for src in mix.sources:
+        for p in sorted(Path(root).glob(src.shards)):
+            stats = p.parent / "norm_stats.json"
+            if stats.is_file():
+                norm_stats.setdefault(src.embodiment, stats)
+    return RunData(
+        data_root=Path(root), mixture=mix, action_tokenizer=action_tokenizer,
+        text_tokenizer=AutoTokenizer.from_pretrained(text_dir), codebook_size=codebook, norm_stats=norm_stats,
+    )  # fmt: skip
+
+
+def smoke_shards(
+    root: str | Path, action_tokenizer: Any = None, embodiments: Sequence[str] | None = None
+) -> tuple[Path, Any, Path, int]:
+    """``(shards dir, action tokenizer, text tokenizer dir, VQ codebook size)`` of the bundled smoke data made
+    with ``action_tokenizer`` (default: the smoke build's own OmniSAT fit); another tokenizer's shards hold the
+    ``embodiments`` it is needed for (default: all of the smoke data's). Builds what is missing."""
+    from omnisat_train.smoke import build_smoke_shards
+    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
+
+    art = build_smoke_shards(root)
+    codebook = int(json.loads((art.vqvae / "config.json").read_text())["codebook_size"])
+    if action_tokenizer is None:
+        return (
+            art.shards,
+            OmniSATTokenizer.from_pretrained(art.action_tokenizer),
+            art.text_tokenizer,
+            codebook,
+        )
+    h = action_tokenizer.content_hash
+    if h == art.action_tokenizer_hash:
+        return art.shards, action_tokenizer, art.text_tokenizer, codebook
+    out = art.root / TOKENIZED_DIR / h
+    if not (out / _DONE).is_file():
+        _pretokenize_smoke(art, action_tokenizer, out, embodiments)
+    return out / "shards", action_tokenizer, art.text_tokenizer, codebook
+
+
+def _pretokenize_smoke(art: Any, action_tokenizer: Any, out: Path, embodiments: Sequence[str] | None) -> None:
+    """The smoke episodes with another action tokenizer: same episodes, VQ grids and instruction ids."""
+    from transformers import Emu3VQVAE, PreTrainedTokenizerFast
+
+    from omnisat_train.embodiment import load_embodiment_specs
+    from omnisat_train.pretokenize import Tokenizers, pretokenize, read_spec_episodes
+    from omnisat_train.smoke import SMOKE_SPECS
+    from omnisat_train.vision import VQImageEncoder
+
+    specs = load_embodiment_specs(SMOKE_SPECS)
+    if embodiments is not None:
+        unknown = set(embodiments) - set(specs)
+        if unknown:
+            raise ValueError(f"the smoke data has no embodiment {sorted(unknown)} (it has {sorted(specs)})")
+        specs = {name: spec for name, spec in specs.items() if name in embodiments}
+    missing = [name for name in specs if name not in action_tokenizer.embodiments]
+    if missing:
+        raise ValueError(
+            f"the action tokenizer knows embodiments {list(action_tokenizer.embodiments)}, the smoke data also "
+            f"needs {missing}"
+        )
+    tok = Tokenizers(
+        action=action_tokenizer,
+        frames=VQImageEncoder(Emu3VQVAE.from_pretrained(art.vqvae).eval()),
+        text=PreTrainedTokenizerFast.from_pretrained(art.text_tokenizer),
+    )
+    log.info(
+        "pretokenizing the smoke episodes for action tokenizer %s into %s", action_tokenizer.content_hash, out
+    )
+    episodes = {name: read_spec_episodes(spec) for name, spec in specs.items()}
+    pretokenize(
+        list(specs.values()), tok, out / "shards", episodes=episodes, episodes_per_shard=4, progress=False
+    )
+    action_tokenizer.save_pretrained(str(out / "action_tokenizer"))
+    atomic_write_json(out / _DONE, {"action_tokenizer_hash": action_tokenizer.content_hash})
+
+
+# --------------------------------------------------------------------------------------------- held-back split
+
+
+@dataclass(frozen=True)
+class EpisodeRef:
+    """Where one episode of a mixture source lives."""
+
+    embodiment: str
+    episode_id: str
+    source: int
+    """Index of the mixture row."""
+    index: int
+    """Sample index in the source's flat index."""
+
+
+def holdout_key(embodiment: str, episode_id: str) -> str:
+    return hashlib.sha256(f"{embodiment}/{episode_id}".encode()).hexdigest()
+
+
+def source_episode_ids(source: SourceIndex) -> list[str]:
+    """Episode ids of a source in its flat-index order: from the shard journals (``shard-*.json``, written with
+    every tar), falling back to each sample's small json member."""
+    ids: list[str] = []
+    for reader, count in zip(source.readers, source.counts):
+        journal = reader.path.with_suffix(".json")
+        entries = json.loads(journal.read_text()).get("episodes") if journal.is_file() else None
+        if entries is not None and len(entries) == count:
+            ids += [e["episode_id"] for e in entries]
+        else:
+            ids += [json.loads(reader.read_raw(i)["json"])["episode_id"] for i in range(int(count))]
+    return ids
+
+
+def split_holdout(sources: Sequence[SourceIndex], per_embodiment: int) -> list[EpisodeRef]:
+    """The held-back episodes: per embodiment, the ``per_embodiment`` smallest :func:`holdout_key`."""
+    by_emb: dict[str, list[tuple[str, EpisodeRef]]] = {}
+    for s, src in enumerate(sources):
+        emb = src.source.embodiment
+        for i, eid in enumerate(source_episode_ids(src)):
+            by_emb.setdefault(emb, []).append((holdout_key(emb, eid), EpisodeRef(emb, eid, s, i)))
+    held = []
+    for emb, refs in by_emb.items():
+        if per_embodiment >= len(refs):
+            raise ValueError(
+                f"eval.holdout_episodes={per_embodiment} but embodiment {emb!r} has only {len(refs)} episodes; "
+                "nothing would be left to train on"
+            )
+        held += [r for _, r in sorted(refs, key=lambda kr: kr[0])[:per_embodiment]]
+    return held
+
+
+class TrainSplit:
+    """A mixture source without its held-back samples; the interface of :class:`~omnisat_train.mixing.SourceIndex`
+    that :class:`~omnisat_train.mixing.MixtureStream` uses (``len``, indexing, ``source``, ``content_hash``)."""
+
+    def __init__(self, base: SourceIndex, exclude: Sequence[int] = ()) -> None:
+        drop = set(int(i) for i in exclude)
+        self.base = base
+        self.source = base.source
+        self.content_hash = base.content_hash
+        self.keep = np.array([i for i in range(len(base)) if i not in drop], dtype=np.int64)
+        if len(self.keep) == 0:
+            raise ValueError(f"mixture source {base.source.embodiment!r}: every sample is held back")
+
+    def __len__(self) -> int:
+        return len(self.keep)
+
+    def __getitem__(self, i: int) -> TokenizedEpisode:
+        return self.base[int(self.keep[i])]
+
+
+def train_sources(sources: Sequence[SourceIndex], held: Sequence[EpisodeRef]) -> list[TrainSplit]:
+    return [TrainSplit(src, [r.index for r in held if r.source == s]) for s, src in enumerate(sources)]
+
+
+def load_episodes(sources: Sequence[SourceIndex], refs: Sequence[EpisodeRef]) -> list[TokenizedEpisode]:
+    return [sources[r.source][r.index] for r in refs]
+
+
+# --------------------------------------------------------------------------------------------- epoch length
+
+
+def estimate_steps_per_epoch(
+    sources: Sequence[SourceIndex],
+    held: Sequence[EpisodeRef],
+    *,
+    rows_per_step: int,
+    seq_len: int,
+) -> int:
+    """Optimizer steps for the training split's tokens to pass once: ``ceil(tokens / (rows_per_step · seq_len))``.
+
+    Tokens per episode come from the shard journals (instruction, VQ codes, action ids, frames) plus the sample
+    layout's structure tokens (each view's row ends and image specials, each packet's start/end, bos and tag),
+    so this is exact up to the square-grid assumption for the row count; windows that repeat the prefix and
+    packing slack are not counted.
+    """
+    held_idx = {(r.source, r.index) for r in held}
+    total = 0
+    for s, src in enumerate(sources):
+        sets = {reader.path.parent for reader in src.readers}
+        views = {p: len(ShardSet.open(p).meta["spec"].get("camera_views") or []) for p in sets}
+        i = 0
+        for reader in src.readers:
+            journal = reader.path.with_suffix(".json")
+            if not journal.is_file():
+                raise ShardFormatError(f"{journal}: missing shard journal (needed for the epoch length)")
+            entries = json.loads(journal.read_text())["episodes"]
+            nv = views[reader.path.parent]
+            for e in entries:
+                if (s, i) not in held_idx:
+                    per_view = e["vq_tokens"] / max(1, e["frames"] * nv) if nv else 0
+                    h = math.isqrt(int(per_view)) if per_view else 0
+                    structure = e["frames"] * (nv * (h + len(f"{h}*{h}") + 4) + 2) + 3
+                    total += e["instruction_tokens"] + e["vq_tokens"] + e["action_tokens"] + structure
+                i += 1
+    return max(1, math.ceil(total / (rows_per_step * seq_len)))
+
+
+def realized_counts(metrics: Mapping[str, float], embodiments: Sequence[str]) -> list[float]:
+    """``data/samples/<emb>`` of a loader's :meth:`~omnisat_train.mixing.MixtureLoader.metrics`, in order."""
+    return [float(metrics.get(f"data/samples/{e}", 0.0)) for e in embodiments]

@@ -1,0 +1,27 @@
+"""Fine-tune Emu3 into a VLA policy with OmniSAT action tokens. With no arguments: the CPU smoke run.
+
+    accelerate launch recipes/emu3_finetune.py                                   # cpu_smoke, bundled real data
+    accelerate launch --config_file launch/accelerate_8gpu_zero2.yaml recipes/emu3_finetune.py --config emu3_8b
+    torchrun --nproc_per_node 2 recipes/emu3_finetune.py --distributed.expected_world_size 2   # 2 CPU ranks
+    python recipes/emu3_finetune.py --help                                       # every field, documented
+
+Exit status: 0 when the run completed, 75 after a SIGTERM/SIGUSR1 checkpoint (requeue with ``--resume``), 1 when
+it stopped on non-finite losses (a checkpoint of the last good weights is written first).
+"""
+
+import logging
+import sys
+
+from omnisat_train.training.checkpoint import PREEMPTED_EXIT_CODE
+from omnisat_train.training.config import parse_cli
+from omnisat_train.training.loop import train
+
+
+def main() -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    result = train(parse_cli())
+    return {"completed": 0, "preempted": PREEMPTED_EXIT_CODE}.get(result.status, 1)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
