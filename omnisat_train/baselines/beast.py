@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from omnisat_train.baselines.common import BaselineTokenizer
+from omnisat_train.baselines.common import BaselineTokenizer, fixed_length_bins
 from omnisat_train.tokenizer.bspline import BSpline
 from omnisat_train.tokenizer.layout import ActionLayout
 
@@ -133,32 +133,6 @@ class BEASTTokenizer(BaselineTokenizer):
     def _decode_norm(self, ids, horizon: int, strict: bool):
         n, dc, bins = self.config.num_basis, len(self.coded), self.config.num_bins
         length = n * dc
-        q = np.zeros((len(ids), length), dtype=np.int64)
-        valid = np.ones(len(ids), dtype=bool)
-        repairs = [""] * len(ids)
-        for b, seq in enumerate(ids):
-            arr = np.asarray(seq, dtype=np.int64)
-            notes = []
-            oob = (arr < 0) | (arr >= bins)
-            if oob.any():
-                notes.append(f"{int(oob.sum())} ids outside [0, {bins}) clamped")
-                arr = np.clip(arr, 0, bins - 1)
-            if len(arr) != length:
-                notes.append(
-                    f"{len(arr)} ids for {length} expected ("
-                    + ("padded" if len(arr) < length else "truncated")
-                    + ")"
-                )
-                full = np.empty(length, dtype=np.int64)
-                k = min(len(arr), length)
-                full[:k] = arr[:k]
-                for j in range(k, length):
-                    # Hold each DoF's last decoded control point (or the mid bin when none was decoded).
-                    full[j] = full[j - dc] if j >= dc else bins // 2
-                arr = full
-            if notes:
-                valid[b] = False
-                repairs[b] = "; ".join(notes)
-            q[b] = arr
+        q, valid, repairs = fixed_length_bins(ids, length, bins, stride=dc)
         ctrl = q.reshape(len(q), n, dc).transpose(0, 2, 1) / (bins - 1) * (self.hi - self.lo) + self.lo
         return self._curves(ctrl, horizon).astype(np.float32), valid, repairs

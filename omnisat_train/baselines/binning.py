@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from omnisat_train.baselines.common import BaselineTokenizer
+from omnisat_train.baselines.common import BaselineTokenizer, fixed_length_bins
 from omnisat_train.tokenizer.layout import ActionLayout
 
 
@@ -55,31 +55,6 @@ class BinningTokenizer(BaselineTokenizer):
     def _decode_norm(self, ids, horizon: int, strict: bool):
         n, dc = self.config.num_bins, len(self.coded)
         length = horizon * dc
-        q = np.zeros((len(ids), length), dtype=np.int64)
-        valid = np.ones(len(ids), dtype=bool)
-        repairs = [""] * len(ids)
-        for b, seq in enumerate(ids):
-            arr = np.asarray(seq, dtype=np.int64)
-            notes = []
-            oob = (arr < 0) | (arr >= n)
-            if oob.any():
-                notes.append(f"{int(oob.sum())} ids outside [0, {n}) clamped")
-                arr = np.clip(arr, 0, n - 1)
-            if len(arr) != length:
-                notes.append(
-                    f"{len(arr)} ids for {length} expected ("
-                    + ("padded" if len(arr) < length else "truncated")
-                    + ")"
-                )
-                full = np.empty(length, dtype=np.int64)
-                k = min(len(arr), length)
-                full[:k] = arr[:k]
-                for j in range(k, length):
-                    full[j] = full[j - dc] if j >= dc else n // 2  # hold the last step
-                arr = full
-            if notes:
-                valid[b] = False
-                repairs[b] = "; ".join(notes)
-            q[b] = arr
+        q, valid, repairs = fixed_length_bins(ids, length, n, stride=dc)
         x = -1.0 + (q + 0.5) * (2.0 / n)
         return x.reshape(len(q), horizon, dc).astype(np.float32), valid, repairs

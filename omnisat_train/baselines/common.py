@@ -14,8 +14,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +22,7 @@ from typing import Any, ClassVar
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
+from omnisat_train.atomic import atomic_directory
 from omnisat_train.episodes.episode import Episode, chunk_episodes
 from omnisat_train.tokenizer.base import ChunkInput, DecodeResult, TokenizerInputError, as_chunk_list
 from omnisat_train.tokenizer.layout import ActionLayout
@@ -87,6 +86,41 @@ def _fit_inputs(
             windows, _ = chunk_episodes(eps, chunk_len, stride or max(1, chunk_len // 3))
             chunks = list(windows)
     return chunks, layout, embodiment or "default"
+
+
+def fixed_length_bins(
+    ids: Sequence[Sequence[int]], length: int, num_bins: int, stride: int
+) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Relaxed reading of fixed-length bin-id sequences (BEAST, binning): ``[B, length]`` bins, validity, repairs.
+
+    Ids outside ``[0, num_bins)`` are clamped; a short sequence is padded by holding each DoF's last value
+    (``stride`` ids back; the mid bin when none was decoded), a long one truncated. Every repair is reported.
+    """
+    q = np.zeros((len(ids), length), dtype=np.int64)
+    valid = np.ones(len(ids), dtype=bool)
+    repairs = [""] * len(ids)
+    for b, seq in enumerate(ids):
+        arr = np.asarray(seq, dtype=np.int64)
+        notes = []
+        oob = (arr < 0) | (arr >= num_bins)
+        if oob.any():
+            notes.append(f"{int(oob.sum())} ids outside [0, {num_bins}) clamped")
+            arr = np.clip(arr, 0, num_bins - 1)
+        if len(arr) != length:
+            notes.append(
+                f"{len(arr)} ids for {length} expected ({'padded' if len(arr) < length else 'truncated'})"
+            )
+            full = np.empty(length, dtype=np.int64)
+            k = min(len(arr), length)
+            full[:k] = arr[:k]
+            for j in range(k, length):
+                full[j] = full[j - stride] if j >= stride else num_bins // 2
+            arr = full
+        if notes:
+            valid[b] = False
+            repairs[b] = "; ".join(notes)
+        q[b] = arr
+    return q, valid, repairs
 
 
 class BaselineTokenizer:
@@ -275,23 +309,10 @@ class BaselineTokenizer:
     def save_pretrained(self, path: str | os.PathLike) -> None:
         """Write ``tokenizer_config.json`` + ``state.safetensors`` atomically (temp dir, then rename)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-        try:
+        with atomic_directory(path) as tmp:
             cfg = {**self._config_json(), "content_hash": self.content_hash}
             (tmp / CONFIG_FILE).write_text(json.dumps(cfg, indent=1))
             save_file({k: np.ascontiguousarray(v) for k, v in self.state.items()}, str(tmp / STATE_FILE))
-            if path.exists():
-                old = path.with_name(f".{path.name}.old")
-                shutil.rmtree(old, ignore_errors=True)
-                path.rename(old)
-                tmp.rename(path)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                tmp.rename(path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike):

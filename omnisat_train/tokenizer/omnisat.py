@@ -11,8 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +21,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from ..atomic import atomic_directory
 from .base import ChunkInput, DecodeResult, TokenizerInputError, as_chunk_batches, as_chunk_list
 from .bpe import CodeBPE
 from .bspline import BSpline
@@ -473,9 +472,7 @@ class OmniSATTokenizer:
         """Write the tokenizer directory atomically (temp dir + rename): json + safetensors, no pickle."""
         self._require_bpe()
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-        try:
+        with atomic_directory(path) as tmp:
             cfg = {**self._config_dict(), "content_hash": self.content_hash}
             (tmp / "tokenizer_config.json").write_text(json.dumps(cfg, indent=1))
             (tmp / "norm_stats.json").write_text(
@@ -484,17 +481,6 @@ class OmniSATTokenizer:
             save_file(self._tensors(), str(tmp / "codebooks.safetensors"))
             (tmp / "bpe.json").write_text(self.bpe.to_str())
             (tmp / "fit_report.json").write_text(json.dumps(self.fit_report, indent=1))
-            if path.exists():
-                old = path.with_name(f".{path.name}.old")
-                shutil.rmtree(old, ignore_errors=True)
-                path.rename(old)
-                tmp.rename(path)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                tmp.rename(path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike, device: str = "cpu") -> OmniSATTokenizer:
