@@ -365,7 +365,11 @@ def _norm_stats(spec: EmbodimentSpec, episodes: Sequence[Episode | SkippedEpisod
             path.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_json(path, stats.to_dict())
     if hasattr(tok.action, "stats"):
-        check_stats_agree(stats, tok.action.stats[spec.name], spec.name)
+        # OmniSAT keeps stats per embodiment; a baseline tokenizer (one embodiment) has a single NormStats.
+        tok_stats = tok.action.stats
+        check_stats_agree(
+            stats, tok_stats[spec.name] if isinstance(tok_stats, Mapping) else tok_stats, spec.name
+        )
     if rank == 0:
         atomic_write_json(root / "norm_stats.json", stats.to_dict())
     return stats
@@ -429,7 +433,9 @@ def pretokenize_embodiment(
         raise ValueError(
             f"the action tokenizer does not know embodiment {spec.name!r} (knows {tok.action.embodiments})"
         )
-    if hasattr(tok.action, "layout") and tok.action.layout(spec.name) != spec.layout:
+    layout = getattr(tok.action, "layout", None)  # OmniSAT: layout(embodiment); baselines: an attribute
+    layout = layout(spec.name) if callable(layout) else layout
+    if layout is not None and layout != spec.layout:
         raise ValueError(f"embodiment {spec.name!r}: the action tokenizer's layout differs from the spec's")
     t0 = time.perf_counter()
     root = Path(out_dir) / spec.name
