@@ -476,11 +476,7 @@ class TrainingRun:
         step = self.progress.step
         if result.status == "completed" and cfg.eval.every_steps and self.last_eval.get("step") != step:
             self._evaluate()
-        if (
-            self.last_checkpoint is None
-            or int(self.last_checkpoint.name) != step
-            or result.status != "completed"
-        ):
+        if self.last_checkpoint is None or int(self.last_checkpoint.name) != step:
             self._save()
         result.step, result.checkpoint, result.eval = step, self.last_checkpoint, self.last_eval
         result.summary = self._summary(result)
