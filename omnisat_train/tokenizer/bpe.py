@@ -9,6 +9,7 @@ splits, and silent drops of symbols unseen in training. Decoding is a table look
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from itertools import chain
 
 import numpy as np
 from tokenizers import Tokenizer, models, trainers
@@ -110,8 +111,8 @@ class CodeBPE:
 
     def decode(self, ids: Sequence[Sequence[int]]) -> tuple[list[np.ndarray], np.ndarray]:
         """Ids per row -> (symbol arrays per row, per-row count of out-of-range ids that were dropped)."""
-        counts = np.fromiter((len(r) for r in ids), dtype=np.int64, count=len(ids))
-        flat = np.fromiter((int(i) for r in ids for i in r), dtype=np.int64, count=int(counts.sum()))
+        counts = np.fromiter(map(len, ids), dtype=np.int64, count=len(ids))
+        flat = np.fromiter(chain.from_iterable(ids), dtype=np.int64, count=int(counts.sum()))
         bad = (flat < 0) | (flat >= self.vocab_size)
         row_of = np.repeat(np.arange(len(ids)), counts)
         n_bad = np.bincount(row_of[bad], minlength=len(ids))

@@ -18,11 +18,54 @@ import numpy as np
 import torch
 from torch import nn
 
+#: Rows per block of the CPU nearest-codeword search: a [256, K] distance block stays in L2 cache, and the small
+#: matmul stays single-threaded (on a loaded 2-core machine torch's 2-thread addmm + argmin over [M, K] measured
+#: 4-12x slower than this; torch's argmin over a short last dim alone ~7x slower than numpy's).
+NEAREST_BLOCK = 256
+
 
 def _nearest(x: torch.Tensor, codebook: torch.Tensor) -> torch.Tensor:
     """Index of the nearest codeword (squared L2) for every row of ``x``."""
+    if x.device.type == "cpu":
+        return torch.from_numpy(nearest_np(_np(x), _np(codebook)))
     # ||x||² is constant per row, so argmin over ||c||² - 2·x·c suffices (one fused addmm).
     return torch.addmm((codebook * codebook).sum(1)[None], x, codebook.T, alpha=-2).argmin(1)
+
+
+def nearest_np(x: np.ndarray, codebook: np.ndarray) -> np.ndarray:
+    """numpy nearest-codeword search in row blocks (see :data:`NEAREST_BLOCK`): ``[M, d], [K, d] -> [M]`` int64."""
+    cbt = np.ascontiguousarray(-2 * codebook.T)
+    c2 = (codebook * codebook).sum(1)
+    out = np.empty(len(x), dtype=np.int64)
+    for i in range(0, len(x), NEAREST_BLOCK):
+        d = x[i : i + NEAREST_BLOCK] @ cbt
+        d += c2
+        d.argmin(1, out=out[i : i + NEAREST_BLOCK])
+    return out
+
+
+def _np(x: torch.Tensor) -> np.ndarray:
+    """A CPU tensor as a float32/float64 numpy array (zero-copy where the dtype allows)."""
+    x = x.detach()
+    return (x if x.dtype in (torch.float32, torch.float64) else x.float()).numpy()
+
+
+def rvq_encode_np(x: np.ndarray, codebooks: np.ndarray) -> np.ndarray:
+    """Greedy residual encode in numpy, block by block through all levels: ``[M, d], [L, K, d] -> [M, L]``."""
+    num_levels = len(codebooks)
+    cbt = np.ascontiguousarray(-2 * codebooks.transpose(0, 2, 1))  # [L, d, K]
+    c2 = (codebooks * codebooks).sum(2)  # [L, K]
+    out = np.empty((len(x), num_levels), dtype=np.int64)
+    for i in range(0, len(x), NEAREST_BLOCK):
+        r = np.array(x[i : i + NEAREST_BLOCK], dtype=codebooks.dtype)
+        for lvl in range(num_levels):
+            d = r @ cbt[lvl]
+            d += c2[lvl]
+            idx = d.argmin(1)
+            out[i : i + NEAREST_BLOCK, lvl] = idx
+            if lvl + 1 < num_levels:
+                r -= codebooks[lvl][idx]
+    return out
 
 
 def kmeans(
@@ -118,6 +161,8 @@ class ResidualVQ(nn.Module):
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """``[M, dim]`` -> codes ``[M, L]`` (all levels, deterministic)."""
         _check_finite(x, "ResidualVQ.encode")
+        if x.device.type == "cpu":
+            return torch.from_numpy(rvq_encode_np(_np(x), _np(self.codebooks)))
         residual = x
         codes = []
         for level in range(self.num_levels):
@@ -131,12 +176,16 @@ class ResidualVQ(nn.Module):
         """Codes ``[M, l]`` with ``l <= L`` -> ``[M, dim]``. A code of -1 means "level missing": contributes 0."""
         if codes.shape[1] > self.num_levels:
             raise ValueError(f"{codes.shape[1]} levels given, the quantizer has {self.num_levels}")
-        out = torch.zeros(len(codes), self.dim, dtype=self.codebooks.dtype, device=codes.device)
-        for level in range(codes.shape[1]):
-            c = codes[:, level]
-            present = c >= 0
-            out = out + torch.where(present[:, None], self.codebooks[level][c.clamp(min=0)], 0.0)
-        return out
+        n_lvl = codes.shape[1]
+        if n_lvl == 0:
+            return torch.zeros(len(codes), self.dim, dtype=self.codebooks.dtype, device=codes.device)
+        # One gather over [L*K, dim] with a zero row appended for missing (-1) codes, then a sum over levels.
+        flat = torch.cat(
+            [self.codebooks[:n_lvl].reshape(-1, self.dim), self.codebooks.new_zeros(1, self.dim)]
+        )
+        offsets = torch.arange(n_lvl, device=codes.device) * self.codebook_size
+        idx = torch.where(codes >= 0, codes + offsets, n_lvl * self.codebook_size)
+        return flat[idx].sum(1)
 
     # -- training -------------------------------------------------------------------------------------------
     def forward(
@@ -159,12 +208,13 @@ class ResidualVQ(nn.Module):
             keep = torch.rand(codes.shape, generator=generator, device=codes.device) >= self.layer_dropout
             # Re-quantize with dropout: a skipped level passes its residual on, so later levels learn to cover it.
             residual = x.detach()
-            q_drop = torch.zeros_like(x)
+            drop_codes = torch.full_like(codes, -1)
             for level in range(self.num_levels):
                 cb = self.codebooks[level].to(x.dtype)
-                q_l = cb[_nearest(residual, cb)] * keep[:, level : level + 1]
-                q_drop = q_drop + q_l
-                residual = residual - q_l
+                idx = _nearest(residual, cb)
+                drop_codes[:, level] = torch.where(keep[:, level], idx, -1)
+                residual = residual - cb[idx] * keep[:, level : level + 1]
+            q_drop = self.decode(drop_codes).to(x.dtype)
             # After both paths used the same codewords: move them (EMA) towards this batch's assignments.
             self._ema_update(x.detach().float(), codes)
         else:
@@ -220,5 +270,6 @@ class ResidualVQ(nn.Module):
 
 
 def _check_finite(x: torch.Tensor, where: str) -> None:
-    if not torch.isfinite(x).all():
+    ok = np.isfinite(_np(x)).all() if x.device.type == "cpu" else bool(torch.isfinite(x).all())
+    if not ok:
         raise ValueError(f"{where}: non-finite values in input; refusing to quantize (codebooks untouched)")

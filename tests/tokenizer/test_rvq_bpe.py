@@ -106,3 +106,23 @@ def test_bpe_rejects_alphabet_larger_than_vocab_and_flags_bad_ids():
     bpe = CodeBPE.train([np.arange(10)[None].repeat(5, 0)], alphabet_size=10, vocab_size=20)
     symbols, n_bad = bpe.decode([[0, 10**6, -1]])
     assert n_bad.tolist() == [2] and symbols[0].tolist() == [0]
+
+
+def test_blocked_numpy_search_matches_dense_argmin(ctrl_items):
+    """The CPU path (numpy, row blocks) picks the same codewords as one dense distance matrix."""
+    from omnisat_train.tokenizer.rvq import NEAREST_BLOCK, nearest_np, rvq_encode_np
+
+    vq = _rvq(levels=4)
+    vq.kmeans_init(ctrl_items, iters=5)
+    x = ctrl_items[: 3 * NEAREST_BLOCK + 17]  # a ragged last block
+    cb = vq.codebooks[0]
+    dense = torch.cdist(x.double(), cb.double()).argmin(1).numpy()
+    assert (nearest_np(x.numpy(), cb.numpy()) == dense).mean() > 0.999  # ties / fp32 rounding only
+    # Residual encode: level by level equals the reference loop.
+    codes, residual = [], x.clone()
+    for lvl in range(4):
+        idx = torch.cdist(residual.double(), vq.codebooks[lvl].double()).argmin(1)
+        codes.append(idx)
+        residual = residual - vq.codebooks[lvl][idx]
+    ref = torch.stack(codes, 1).numpy()
+    assert (rvq_encode_np(x.numpy(), vq.codebooks.numpy()) == ref).all(1).mean() > 0.99
