@@ -18,7 +18,9 @@ not clipped), so methods with different internal stats compare on the same scale
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import os
 import sys
 import time
@@ -62,7 +64,8 @@ def source_key(ep: Episode) -> str:
     return ep.episode_id.split("/arm")[0].split("/seg")[0]
 
 
-def load_split(name: str, root: Path, seed: int = 0) -> dict[str, Any]:
+def load_split(name: str, root: Path, seed: int = 0, horizon: int | None = None) -> dict[str, Any]:
+    """Split by source (10%, at least 2 sources held out), chunk at ``horizon`` (default: the dataset's T)."""
     spec = DATASETS[name]
     eps: list[Episode] = []
     for src in spec["sources"]:
@@ -71,11 +74,12 @@ def load_split(name: str, root: Path, seed: int = 0) -> dict[str, Any]:
     assert len(layouts) == 1, f"{name}: sources with different layouts"
     keys = sorted({source_key(e) for e in eps})
     rng = np.random.default_rng(seed)
-    n_test = max(1, round(0.1 * len(keys)))
+    # 10% of sources, but at least 2: one held-out robosuite source is 2-4% of its chunks and one task only.
+    n_test = max(2, round(0.1 * len(keys)))
     test_keys = set(rng.permutation(keys)[:n_test].tolist())
     train = [e for e in eps if source_key(e) not in test_keys]
     test = [e for e in eps if source_key(e) in test_keys]
-    T, stride = spec["T"], spec["stride"]
+    T, stride = horizon or spec["T"], spec["stride"]
     train_chunks, _ = chunk_episodes(train, T, stride)
     test_chunks, _ = chunk_episodes(test, T, stride)
     rs = RunningStats(eps[0].layout.dim, reservoir_size=len(train_chunks) * T)
@@ -227,27 +231,83 @@ def baseline_grid(quick: bool, T: int) -> list[tuple[str, type, Any]]:
     return grid
 
 
-def omnisat_grid(quick: bool, steps: int) -> list[tuple[str, Any]]:
-    from omnisat_train.tokenizer.config import OmniSATConfig, preset
+def omnisat_grid(quick: bool, steps: int, T: int) -> list[tuple[str, Any]]:
+    """OmniSAT configurations per dataset: the N x L grid (paper Table 5) plus one-factor variations around N8 L4."""
+    from omnisat_train.tokenizer.config import GroupConfig, OmniSATConfig, preset
 
-    fast = {
+    fast = _omnisat_fit_settings(steps)
+    if quick:
+        return [("OmniSAT N8 L4", OmniSATConfig(num_ctrl=8, num_levels=4, **fast))]
+
+    def cfg(n: int = 8, lv: int = 4, pos: int = 256, grip: GroupConfig | None = None, **kw) -> Any:
+        groups = {
+            "position": GroupConfig(pos, 3),
+            "rotation": GroupConfig(pos, 3),
+            "gripper": grip or GroupConfig(64, 0),
+        }
+        return OmniSATConfig(num_ctrl=n, num_levels=lv, groups=groups, **{**fast, **kw})
+
+    grid = [(f"OmniSAT N{n} L{lv}", cfg(n, lv)) for n in (4, 6, 8, 10, 12) for lv in (1, 2, 4, 8)]
+    # Codebook size per level (paper Table 6); 1024 needs a larger BPE vocab for its 2112-symbol alphabet.
+    grid += [
+        (f"OmniSAT N8 L4 K{k}", cfg(pos=k, bpe_vocab_size=2048 if k < 1024 else 4096))
+        for k in (64, 128, 512, 1024)
+    ]
+    grid += [(f"OmniSAT N{n} L4 mlp", cfg(n, encoder="mlp")) for n in (8, 12)]
+    grid += [(f"OmniSAT N8 L{lv} level_major", cfg(lv=lv, order="level_major")) for lv in (4, 8)]
+    grid += [("OmniSAT N8 L2 group_level", cfg(lv=2, symbol_map="group_level")),
+             ("OmniSAT N8 L4 group_level v4096", cfg(symbol_map="group_level", bpe_vocab_size=4096)),
+             ("OmniSAT N8 L4 v4096", cfg(bpe_vocab_size=4096))]  # fmt: skip
+    # 512 is below the 576-symbol alphabet of 256/256/64 codes: halve the codebooks to fit it.
+    grid += [("OmniSAT N8 L4 bpe-off", cfg(bpe_vocab_size=None)), ("OmniSAT N8 L4 v1024", cfg(bpe_vocab_size=1024)),
+             ("OmniSAT N8 L4 K128 v512", cfg(pos=128, bpe_vocab_size=512))]  # fmt: skip
+    # Gripper handling: more degree-0 segments (one per step at N=T: every switch time representable), fewer levels.
+    grid += [(f"OmniSAT N8 L4 grip-N{g}", cfg(grip=GroupConfig(64, 0, num_ctrl=g))) for g in (T // 2, T)]
+    grid += [(f"OmniSAT N{n} L4 grip-N{T} grip-L1", cfg(n, grip=GroupConfig(64, 0, num_ctrl=T, num_levels=1)))
+             for n in (8, 12)]  # fmt: skip
+    grid += [
+        (f"OmniSAT N12 L8 grip-N{T} grip-L1", cfg(12, 8, grip=GroupConfig(64, 0, num_ctrl=T, num_levels=1)))
+    ]
+    # Training length: 5x the steps (convergence check).
+    grid += [("OmniSAT N8 L4 5x steps", cfg(steps=5 * steps))]
+    # The old protocol: fit on the stride-10 train chunks only (10x fewer windows), the control for "more data".
+    grid += [("OmniSAT N8 L4 stride10-fit", cfg())]
+    grid += [("OmniSAT paper", preset("paper", **fast))]
+    return grid
+
+
+def _omnisat_fit_settings(steps: int) -> dict[str, Any]:
+    """Fit settings of every benchmark OmniSAT run (moderate batch: 2 shared cores); the fit report is skipped."""
+    return {
         "steps": steps,
         "batch_size": 2048,
         "kmeans_init_chunks": 4096,
         "kmeans_iters": 10,
         "val_fraction": 0.0,
     }
-    if quick:
-        return [("OmniSAT N8 L4", OmniSATConfig(num_ctrl=8, num_levels=4, **fast))]
-    grid = [(f"OmniSAT N{n} L{lv}", OmniSATConfig(num_ctrl=n, num_levels=lv, **fast))
-            for n in (4, 6, 8, 10, 12) for lv in (1, 2, 4, 8)]  # fmt: skip
-    grid += [(f"OmniSAT N8 L8 bpe{v}", OmniSATConfig(num_ctrl=8, num_levels=8, bpe_vocab_size=v or None, **fast))
-             for v in (0, 512, 1024)]  # fmt: skip
-    grid += [
-        ("OmniSAT N8 L8 level_major", OmniSATConfig(num_ctrl=8, num_levels=8, order="level_major", **fast))
-    ]
-    grid += [("OmniSAT paper", preset("paper", **fast))]
-    return grid
+
+
+def fit_omnisat(data: dict, cfg: Any, *, stride10: bool = False) -> tuple[Any, float]:
+    """Fit on the train split's *episodes* (windows drawn at every start, stride 1) or, as the old protocol, on its
+    stride-10 chunks only (``stride10``)."""
+    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
+
+    episodes = list(data["train_chunks"]) if stride10 else [e.actions for e in data["train"]]
+    t0 = time.perf_counter()
+    tok = OmniSATTokenizer.fit(episodes, data["layout"], cfg, embodiment=data["name"], progress=False)
+    return tok, time.perf_counter() - t0
+
+
+def fit_pooled(datas: list[dict], cfg: Any) -> tuple[Any, float]:
+    """One tokenizer over every dataset (the unified token space): shared group codebooks, per-dataset stats."""
+    from omnisat_train.tokenizer.omnisat import EmbodimentData, OmniSATTokenizer
+
+    t0 = time.perf_counter()
+    tok = OmniSATTokenizer.fit(
+        [EmbodimentData(d["name"], [e.actions for e in d["train"]], d["layout"]) for d in datas], config=cfg,
+        progress=False,
+    )  # fmt: skip
+    return tok, time.perf_counter() - t0
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -316,7 +376,7 @@ def markdown(records: list[dict], splits: dict[str, str], args: argparse.Namespa
         "reported; `MAE unclipped` leaves them out). Values/token = T*D/E[L] (the paper's R), steps/token = T/E[L]. "
         f"Throughput at batch {THROUGHPUT_BATCH}, BPE included. Methods run: `{args.methods}`"
         + (
-            f" (OmniSAT fitting steps: {args.omnisat_steps or (10 if args.quick else 300)})."
+            f" (OmniSAT fitting steps: {args.omnisat_steps or (10 if args.quick else 200)})."
             if "omnisat" in args.methods
             else "."
         ),
@@ -388,6 +448,48 @@ def pareto_plot(records: list[dict], ds: str, path: Path) -> None:
 # ---------------------------------------------------------------------------------------------------------------
 
 
+def run_baselines(data: dict, quick: bool, methods: set[str], only: set[str] | None = None) -> list[dict]:
+    out = []
+    for label, cls, cfg in baseline_grid(quick, data["T"]):
+        if label.split()[0].split("-")[0].lower() not in methods or (only is not None and label not in only):
+            continue
+        t0 = time.perf_counter()
+        try:
+            tok = cls.fit(data["train_chunks"], data["layout"], cfg, embodiment=data["name"])
+        except ValueError as e:  # e.g. FAST: alphabet larger than the vocab at this scale
+            print(f"  {label}: not fitted ({e})", flush=True)
+            continue
+        rec = measure(data, label, cfg, tok, time.perf_counter() - t0)
+        out.append(rec)
+        print(f"  {label} T{data['T']}: {rec['tokens_mean']:.1f} tok, {rec['values_per_token']:.2f} v/tok, "
+              f"MAE {rec['mae_norm']:.3g}, clip {rec['clipped_fraction']:.1%}, "
+              f"enc {rec['encode_chunks_per_s']:.0f}/s", flush=True)  # fmt: skip
+    return out
+
+
+def _omnisat_record(data: dict, label: str, cfg: Any, tok: Any, fit_s: float) -> dict:
+    rec = measure(data, label, cfg, tok, fit_s, omnisat=True)
+    print(f"  {label} T{data['T']}: {rec['tokens_mean']:.1f} tok, {rec['values_per_token']:.2f} v/tok, "
+          f"MAE {rec['mae_norm']:.3g} (fit {rec['fit_mae_norm']:.3g}, train {rec['train_mae_norm']:.3g}), "
+          f"max {rec['max_err']:.2f}, fit {fit_s:.0f}s, enc {rec['encode_chunks_per_s']:.0f}/s", flush=True)  # fmt: skip
+    return rec
+
+
+def run_omnisat_grid(data: dict, quick: bool, steps: int, only: set[str] | None = None) -> list[dict]:
+    out = []
+    grid = omnisat_grid(quick, steps, data["T"])
+    for label, cfg in grid:
+        if only is not None and label not in only:
+            continue
+        try:
+            tok, fit_s = fit_omnisat(data, cfg, stride10=label.endswith("stride10-fit"))
+        except ValueError as e:  # e.g. an alphabet larger than the BPE vocab
+            print(f"  {label}: not fitted ({e})", flush=True)
+            continue
+        out.append(_omnisat_record(data, label, cfg, tok, fit_s))
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="CI-sized run (< 5 min on 2 cores)")
@@ -395,71 +497,130 @@ def main() -> None:
                    help="folder with the dev datasets (default: ../shared/data; tests/data works for a smoke run)")  # fmt: skip
     p.add_argument("--datasets", default=None, help="comma-separated subset of " + ",".join(DATASETS))
     p.add_argument("--methods", default="fast,beast,binning,omnisat", help="comma-separated method families")
+    p.add_argument("--sweeps", default="grid,pooled,horizon,speed",
+                   help="full-run parts: grid (every method per dataset), pooled (one OmniSAT over all datasets), "
+                   "horizon (T = 10/20/50 for OmniSAT and FAST), speed (fit on 1M chunks)")  # fmt: skip
     p.add_argument(
-        "--omnisat-steps", type=int, default=None, help="OmniSAT fitting steps (default: 10 quick, 300 full)"
+        "--only", default=None, help="comma-separated method labels to run (default: all of the grid)"
     )
+    p.add_argument("--horizon-omnisat", default="OmniSAT N8 L4,OmniSAT paper",
+                   help="grid labels re-fitted at each horizon of the horizon sweep")  # fmt: skip
+    p.add_argument("--pooled-omnisat", default="OmniSAT N8 L4,OmniSAT N12 L4 mlp,OmniSAT paper",
+                   help="grid labels fitted once over all datasets")  # fmt: skip
+    p.add_argument(
+        "--omnisat-steps", type=int, default=None, help="OmniSAT fitting steps (default: 10 quick, 200 full)"
+    )
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads (default 1: on the shared 2-core machine a 2-thread fit measured 5x "
+                   "slower than a 1-thread one, from contention on small ops; 0 leaves torch's default)")  # fmt: skip
     p.add_argument("--out", type=Path, default=RESULTS)
+    p.add_argument("--merge", default=None,
+                   help="comma-separated result JSONs (e.g. of parallel partial runs): merge them into --out's "
+                   "tokenizers.json (a newer record replaces one with the same dataset/method/horizon), rewrite "
+                   "the tables and plots, run nothing")  # fmt: skip
     args = p.parse_args()
+    if args.threads:
+        __import__("torch").set_num_threads(args.threads)
     methods = set(args.methods.split(","))
+    sweeps = set(args.sweeps.split(","))
+    only = set(args.only.split(",")) if args.only else None
     names = (
         args.datasets.split(",")
         if args.datasets
         else (["robosuite", "puma", "bridge"] if args.quick else list(DATASETS))
     )
-    steps = args.omnisat_steps or (10 if args.quick else 300)
+    steps = args.omnisat_steps or (10 if args.quick else 200)
     args.out.mkdir(parents=True, exist_ok=True)
+    tag = "_quick" if args.quick else ""
     t_start = time.perf_counter()
 
     records: list[dict] = []
-    splits: dict[str, str] = {}
-    if "fast" in methods:
+    if args.merge:
+        records = merge_records([args.out / f"tokenizers{tag}.json", *map(Path, args.merge.split(","))])
+        write_outputs(records, args, tag)
+        return
+    if "fast" in methods and "grid" in sweeps and only is None:
         records += synthetic_fast_check()
+    datas = {}
     for name in names:
         try:
-            data = load_split(name, args.root)
+            datas[name] = data = load_split(name, args.root)
         except ValueError as e:
             print(f"skip {name}: {e}", file=sys.stderr)
             continue
-        splits[name] = data["split"]
         print(f"== {name}: {data['split']}", flush=True)
-        for label, cls, cfg in baseline_grid(args.quick, data["T"]):
-            if label.split()[0].split("-")[0].lower() not in methods:
-                continue
-            t0 = time.perf_counter()
-            try:
-                tok = cls.fit(data["train_chunks"], data["layout"], cfg, embodiment=name)
-            except ValueError as e:  # e.g. FAST: alphabet larger than the vocab at this scale
-                print(f"  {label}: not fitted ({e})", flush=True)
-                continue
-            rec = measure(data, label, cfg, tok, time.perf_counter() - t0)
-            records.append(rec)
-            print(f"  {label}: {rec['tokens_mean']:.1f} tok, {rec['values_per_token']:.2f} v/tok, "
-                  f"MAE {rec['mae_norm']:.3g}, clip {rec['clipped_fraction']:.1%}, "
-                  f"enc {rec['encode_chunks_per_s']:.0f}/s", flush=True)  # fmt: skip
-        if "omnisat" in methods and name != "bridge":
-            from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
-
-            grid = omnisat_grid(args.quick, steps)
-            if args.quick and name != "robosuite":
-                grid = []
-            for label, cfg in grid:
-                t0 = time.perf_counter()
-                tok = OmniSATTokenizer.fit(
-                    list(data["train_chunks"]), data["layout"], cfg, embodiment=name, progress=False
+        if "grid" in sweeps:
+            records += run_baselines(data, args.quick, methods, only)
+            if "omnisat" in methods and name != "bridge" and (not args.quick or name == "robosuite"):
+                records += run_omnisat_grid(data, args.quick, steps, only)
+    spline_sets = [
+        d for n, d in datas.items() if n != "bridge"
+    ]  # Bridge: 10-step episodes, no 30-step window
+    if not args.quick and "omnisat" in methods and "pooled" in sweeps and len(spline_sets) > 1:
+        grid = dict(omnisat_grid(False, steps, DATASETS["robosuite"]["T"]))
+        for label in args.pooled_omnisat.split(","):
+            tok, fit_s = fit_pooled(spline_sets, grid[label])
+            print(f"== pooled {label} over {[d['name'] for d in spline_sets]}: fit {fit_s:.0f}s", flush=True)
+            for d in spline_sets:
+                records.append(
+                    _omnisat_record(d, label.replace("OmniSAT", "OmniSAT-pooled"), grid[label], tok, fit_s)
                 )
-                rec = measure(data, label, cfg, tok, time.perf_counter() - t0, omnisat=True)
-                records.append(rec)
-                print(f"  {label}: {rec['tokens_mean']:.1f} tok, {rec['values_per_token']:.2f} v/tok, "
-                      f"MAE {rec['mae_norm']:.3g} (fit {rec['fit_mae_norm']:.3g}, train {rec['train_mae_norm']:.3g}), "
-                      f"fit {rec['fit_s']:.0f}s", flush=True)  # fmt: skip
+    if not args.quick and "horizon" in sweeps:
+        for name in [n for n in names if n != "bridge"]:
+            for T in (10, 20, 50):
+                try:
+                    data = load_split(name, args.root, horizon=T)
+                except ValueError as e:
+                    print(f"skip {name} T={T}: {e}", file=sys.stderr)
+                    continue
+                print(f"== {name} T={T}: {data['split']}", flush=True)
+                if "fast" in methods:
+                    records += run_baselines(
+                        data, False, {"fast"}, {"FAST s10 v2048", "FAST s20 v2048", "FAST-dofmajor s10 v2048"}
+                    )
+                if "omnisat" in methods:
+                    grid = dict(omnisat_grid(False, steps, T))
+                    for label in args.horizon_omnisat.split(","):
+                        cfg = dataclasses.replace(grid[label], chunk_len=T)
+                        tok, fit_s = fit_omnisat(data, cfg)
+                        records.append(_omnisat_record(data, label, cfg, tok, fit_s))
+    if not args.quick and "omnisat" in methods and "speed" in sweeps and "robosuite" in datas:
+        records.append(fit_speed(datas["robosuite"]))
 
-    tag = "_quick" if args.quick else ""
+    write_outputs(records, args, tag)
+    print(f"wrote {args.out}/tokenizers{tag}.* in {time.perf_counter() - t_start:.0f} s")
+
+
+def fit_speed(data: dict) -> dict:
+    """Fit the default configuration on 1M sampled chunks (batch 8192) and measure it like every other record."""
+    from omnisat_train.tokenizer.config import OmniSATConfig
+
+    cfg = OmniSATConfig(steps=math.ceil(1_000_000 / 8192), batch_size=8192, val_fraction=0.0)
+    tok, fit_s = fit_omnisat(data, cfg)
+    rec = _omnisat_record(data, "OmniSAT default fit-1M", cfg, tok, fit_s)
+    rec["fit_chunks"] = cfg.steps * cfg.batch_size
+    return rec
+
+
+def merge_records(paths: list[Path]) -> list[dict]:
+    merged: dict[tuple, dict] = {}
+    for path in paths:
+        if path.exists():
+            for r in json.loads(path.read_text()):
+                merged[(r["dataset"], r["method"], r.get("horizon"))] = r
+    return list(merged.values())
+
+
+def write_outputs(records: list[dict], args: argparse.Namespace, tag: str) -> None:
+    splits = {
+        r["dataset"]: r["split"]
+        for r in records
+        if r.get("horizon") == DATASETS.get(r["dataset"], {}).get("T")
+    }
     (args.out / f"tokenizers{tag}.json").write_text(json.dumps(records, indent=1))
     (args.out / f"tokenizers{tag}.md").write_text(markdown(records, splits, args))
     for ds in splits:
-        if any(r["dataset"] == ds for r in records):
-            pareto_plot(records, ds, args.out / f"tokenizers{tag}_{ds}.png")
-    print(f"wrote {args.out}/tokenizers{tag}.* in {time.perf_counter() - t_start:.0f} s")
+        pareto_plot(records, ds, args.out / f"tokenizers{tag}_{ds}.png")
 
 
 if __name__ == "__main__":

@@ -17,6 +17,8 @@ class GroupConfig:
     """B-spline degree (0 = piecewise constant, the paper's gripper setting)."""
     num_ctrl: int | None = None
     """Control points per DoF; None takes :attr:`OmniSATConfig.num_ctrl`."""
+    num_levels: int | None = None
+    """Residual levels of this group; None takes :attr:`OmniSATConfig.num_levels` (a binary gripper needs fewer)."""
 
 
 def _default_groups() -> dict[str, GroupConfig]:
@@ -103,11 +105,16 @@ class OmniSATConfig:
 
     def group(self, name: str) -> GroupConfig:
         g = self.groups.get(name, self.default_group)
-        return dataclasses.replace(g, num_ctrl=g.num_ctrl or self.num_ctrl)
+        return dataclasses.replace(
+            g, num_ctrl=g.num_ctrl or self.num_ctrl, num_levels=g.num_levels or self.num_levels
+        )
 
     def __post_init__(self) -> None:
         if self.num_levels < 1:
             raise ValueError(f"num_levels must be >= 1, got {self.num_levels}")
+        for name, g in {**self.groups, "default_group": self.default_group}.items():
+            if g.num_levels is not None and g.num_levels < 1:
+                raise ValueError(f"group {name!r}: num_levels must be >= 1, got {g.num_levels}")
         if self.order not in ("dof_major", "level_major"):
             raise ValueError(f"order must be 'dof_major' or 'level_major', got {self.order!r}")
         if self.symbol_map not in ("group", "group_level"):

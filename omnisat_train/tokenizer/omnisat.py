@@ -64,7 +64,7 @@ class _Stream:
         entries = []  # (group, position of the DoF within the group, level)
         for g, dims in layout.groups.items():
             for j in range(len(dims)):
-                for lvl in range(cfg.num_levels):
+                for lvl in range(cfg.group(g).num_levels):
                     entries.append((g, j, lvl))
         if cfg.order == "level_major":
             entries.sort(key=lambda e: e[2])  # stable: within a level, DoFs keep group order
@@ -77,7 +77,7 @@ class _Stream:
         # For each group, the stream positions of its codes as a [|g|, L] index matrix.
         self.index = {}
         for g, dims in layout.groups.items():
-            m = np.zeros((len(dims), cfg.num_levels), dtype=np.int64)
+            m = np.zeros((len(dims), cfg.group(g).num_levels), dtype=np.int64)
             for pos, (gg, j, lvl) in enumerate(entries):
                 if gg == g:
                     m[j, lvl] = pos
@@ -116,7 +116,7 @@ class OmniSATTokenizer:
             quantizers[g] = ResidualVQ(
                 gc.num_ctrl,
                 gc.codebook_size,
-                config.num_levels,
+                gc.num_levels,
                 decay=config.ema_decay,
                 dead_code_threshold=config.dead_code_threshold,
                 layer_dropout=config.layer_dropout,
@@ -139,7 +139,7 @@ class OmniSATTokenizer:
         off = 0
         for g in self.group_names:
             size = config.group(g).codebook_size
-            for lvl in range(config.num_levels):
+            for lvl in range(config.group(g).num_levels):
                 self._offsets[(g, lvl)] = off
                 if config.symbol_map == "group_level":
                     off += size
@@ -389,7 +389,7 @@ class OmniSATTokenizer:
         stream = self._streams[emb]
         return {
             g: self.quantizers[g].usage(
-                torch.from_numpy(codes[:, stream.index[g]].reshape(-1, self.config.num_levels))
+                torch.from_numpy(codes[:, stream.index[g]].reshape(-1, self.config.group(g).num_levels))
             )
             for g in self.layouts[emb].groups
         }

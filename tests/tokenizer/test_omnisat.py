@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from omnisat_train.tokenizer.config import OmniSATConfig, preset
+from omnisat_train.tokenizer.config import GroupConfig, OmniSATConfig, preset
 from omnisat_train.tokenizer.layout import ActionLayout
 from omnisat_train.tokenizer.omnisat import EmbodimentData, OmniSATTokenizer
 
@@ -201,3 +201,36 @@ def test_config_round_trip():
         OmniSATConfig.from_dict({"bogus": 1})
     with pytest.raises(ValueError, match="unknown OmniSAT preset"):
         preset("nope")
+
+
+def _switch_chunks(episodes: list[np.ndarray]) -> np.ndarray:
+    """30-step Panda windows (stride 3) in which the gripper command flips."""
+    chunks = np.concatenate([np.stack([e[i : i + 30] for i in range(0, len(e) - 30, 3)]) for e in episodes])
+    return chunks[(np.abs(np.diff(chunks[:, :, 6], axis=1)) > 0.5).any(1)]
+
+
+def test_gripper_segments_and_levels_per_group(panda_episodes, panda_tok, tmp_path):
+    """A degree-0 gripper with one segment per step (N = T) and one level: every switch time is representable."""
+    base = preset("tiny")
+    cfg = dataclasses.replace(
+        base, groups={**base.groups, "gripper": GroupConfig(64, 0, num_ctrl=30, num_levels=1)}
+    )
+    tok = OmniSATTokenizer.fit(
+        panda_episodes, ActionLayout.single_arm(7), cfg, embodiment="panda", progress=False
+    )
+    assert tok.codes_per_chunk("panda") == 6 * 4 + 1
+    sw = _switch_chunks(panda_episodes)
+    assert len(sw) > 50
+    errs = {}
+    for name, t in (("base", panda_tok), ("switch", tok)):
+        e = np.abs(t.decode(t.encode(sw, "panda"), 30, "panda")[:, :, 6] - sw[:, :, 6])
+        errs[name] = (e.mean(), (e.max(1) > 1).mean())  # gripper MAE, share of chunks with a flipped step
+    # Measured: MAE 0.12 -> 0.018, flipped chunks 84% -> 12% (the tiny preset's 6 segments of 5 steps).
+    assert errs["switch"][0] < 0.3 * errs["base"][0], errs
+    assert errs["switch"][1] < 0.3 < errs["base"][1], errs
+    assert [len(v) for v in tok.codebook_usage(sw, "panda").values()] == [4, 4, 1]
+    tok.save_pretrained(tmp_path / "tok")
+    again = OmniSATTokenizer.from_pretrained(tmp_path / "tok")
+    assert again.encode(sw[:20], "panda") == tok.encode(sw[:20], "panda")
+    with pytest.raises(ValueError, match="num_levels must be >= 1"):
+        OmniSATConfig(groups={"gripper": GroupConfig(64, 0, num_levels=0)})
