@@ -309,7 +309,7 @@ class TrainingRun:
         from accelerate.utils import set_seed
 
         from omnisat_train.mixing import MixtureLoader, Packing, SourceIndex
-        from omnisat_train.sequence import SampleBuilder, SampleConfig, Targets
+        from omnisat_train.sequence import SampleBuilder, SampleConfig
         from omnisat_train.training import data as rundata
         from omnisat_train.training.distributed import build_accelerator, launch_report
         from omnisat_train.training.flops import FlopsModel, current_device_peak_flops
@@ -354,17 +354,17 @@ class TrainingRun:
         self.peak_flops = current_device_peak_flops(acc.device)
 
         # -- samples and packed rows ----------------------------------------------------------------------------
-        targets = {e: Targets(vision=False) for e in cfg.loss.vision_loss_off if e in self.embodiments}
         self.builder = SampleBuilder(
             self.vocab, ImageLayout.from_tokenizer(d.text_tokenizer, d.codebook_size),
-            SampleConfig(max_length=cfg.data.seq_len, bos_id=d.text_tokenizer.bos_token_id, targets=targets),
+            SampleConfig(max_length=cfg.data.seq_len, bos_id=d.text_tokenizer.bos_token_id,
+                         targets=cfg.loss.sample_targets()),
         )  # fmt: skip
         mask_dtype = self._compute_dtype()
         self.collate = PackingCollator(
             cfg.data.seq_len, d.text_tokenizer.pad_token_id, attn_implementation=cfg.model.attn_implementation,
             mask_dtype=mask_dtype,
         )  # fmt: skip
-        self.loss_config = CoreLossConfig(lambda_vis=cfg.loss.lambda_vis, lambda_act=cfg.loss.lambda_act)
+        self.loss_config = cfg.loss.core()
         self.ga = acc.gradient_accumulation_steps
         self.loader = MixtureLoader(
             d.mixture, d.data_root, rank=acc.process_index, world_size=self.world,
