@@ -434,7 +434,9 @@ _register(
         data=DataConfig(
             mixture="cpu_smoke",
             shard_dir="runs/cpu_smoke_shards",
-            seq_len=512,
+            # A Bridge episode (2 frames) is one ~615-token sample and a hand episode 325-484: rows of 640 pack
+            # 0.91 full on the smoke mixture, rows of 512 only 0.63 (one 310-token window per row).
+            seq_len=640,
             build_smoke_data=True,
             num_workers=0,
         ),
