@@ -76,10 +76,13 @@ SCHEMA_VERSION = 1
 # The benchmark's configurations
 
 
-_TINY = get_config("cpu_smoke").model
-#: cpu_smoke's decoder (0.3 M parameters without embeddings/head). Positions beyond ``seq_len``: an untrained model
-#: generates up to 1.25x the longest packet (2254 tokens for 1 s of binned hand keypoints) before it is cut off.
-CPU_MODEL = dataclasses.replace(_TINY, max_position_embeddings=4096)
+#: A random Emu3 of cpu_smoke's sizes: 0.30 M parameters without embeddings/head, trains at a few steps per
+#: second on 2 idle cores. Positions beyond ``seq_len``: an untrained model generates up to 1.25x the longest packet
+#: (2254 tokens for 1 s of binned hand keypoints) before the loop's evaluation cuts it off.
+CPU_MODEL = ModelConfig(
+    vocab_size=2048, hidden_size=128, intermediate_size=256, num_hidden_layers=2, num_attention_heads=4,
+    num_key_value_heads=2, max_position_embeddings=4096, dtype="float32",
+)  # fmt: skip
 #: ~76 M non-embedding parameters: the same run where a GPU is available (bf16, sdpa).
 GPU_MODEL = ModelConfig(
     vocab_size=2048, hidden_size=768, intermediate_size=2048, num_hidden_layers=12, num_attention_heads=12,

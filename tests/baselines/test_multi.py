@@ -1,0 +1,59 @@
+"""PerEmbodimentTokenizer: one-embodiment baselines behind one multi-embodiment id space."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from omnisat_train.baselines import BinningTokenizer, FASTTokenizer
+from omnisat_train.baselines.multi import PerEmbodimentTokenizer
+from omnisat_train.tokenizer.base import TokenizerInputError
+from omnisat_train.tokenizer.layout import ActionLayout
+
+ROBOT = ActionLayout(dim=7, position=(0, 1, 2), rotation=(3, 4, 5), gripper=(6,))
+HAND = ActionLayout(dim=4, extra={"fingers": (0, 1, 2, 3)})
+
+
+def _walks(n: int, t: int, d: int, seed: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [np.cumsum(rng.normal(0, 0.05, (t, d)), axis=0).astype(np.float32) for _ in range(n)]
+
+
+def _fit(cls, shared: bool) -> PerEmbodimentTokenizer:
+    members = {
+        "robot": cls.fit(_walks(12, 40, 7, 0), ROBOT, embodiment="robot", chunk_len=10, stride=2),
+        "hand": cls.fit(_walks(12, 40, 4, 1), HAND, embodiment="hand", chunk_len=10, stride=2),
+    }
+    return PerEmbodimentTokenizer(members, shared_ids=shared)
+
+
+def test_fast_members_get_disjoint_ranges_and_round_trip(tmp_path):
+    tok = _fit(FASTTokenizer, shared=False)
+    r, h = tok.members["robot"], tok.members["hand"]
+    assert tok.offsets == {"robot": 0, "hand": r.vocab_size} and tok.vocab_size == r.vocab_size + h.vocab_size
+    chunks = np.stack(_walks(3, 10, 4, 2))
+    ids = tok.encode(chunks, embodiment="hand")
+    assert all(r.vocab_size <= i < tok.vocab_size for seq in ids for i in seq)
+    assert ids == [[i + r.vocab_size for i in seq] for seq in h.encode(chunks, clip=True)]
+    np.testing.assert_allclose(tok.decode(ids, 10, "hand"), h.decode(h.encode(chunks, clip=True), 10))
+    # A robot id in a hand packet is out of the hand's range: repaired and flagged, never silently decoded.
+    bad = tok.decode([[0, *ids[0]]], 10, "hand", strict=False)
+    assert not bad.valid[0] and bad.repairs[0]
+
+    tok.save_pretrained(tmp_path / "tok")
+    back = PerEmbodimentTokenizer.from_pretrained(tmp_path / "tok")
+    assert back.content_hash == tok.content_hash and back.encode(chunks, embodiment="hand") == ids
+
+
+def test_binning_members_share_ids_and_clipping_is_counted():
+    tok = _fit(BinningTokenizer, shared=True)
+    assert tok.vocab_size == 256 and tok.offsets == {"robot": 0, "hand": 0}
+    far = np.full((1, 10, 7), 50.0, dtype=np.float32)  # far beyond the fitted range
+    assert tok.encode(far, embodiment="robot") and tok.clipped_chunks["robot"] == 1
+    with pytest.raises(TokenizerInputError, match="outside the fitted range"):
+        tok.encode(far, embodiment="robot", clip=False)
+    with pytest.raises(TokenizerInputError, match="embodiment is required"):
+        tok.encode(far)
+    with pytest.raises(TokenizerInputError, match="unknown embodiment 'arm'"):
+        tok.decode([[1, 2]], 10, "arm")
+    assert tok.content_hash != _fit(BinningTokenizer, shared=False).content_hash
