@@ -76,7 +76,12 @@ def build_model(cfg: ModelConfig, text_tokenizer: Any) -> torch.nn.Module:
         # _from_config, not the constructor: it builds under DeepSpeed's zero.Init when ZeRO-3 is configured.
         model = Emu3ForCausalLM._from_config(config, dtype=dtype, attn_implementation=cfg.attn_implementation)
     if cfg.gradient_checkpointing:
-        model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+        # Non-reentrant: works with DDP/ZeRO hooks and inputs that need no grad (transformers' own default now).
+        enable = getattr(model, "activation_checkpointing_enable", None)  # the name since transformers 5.2x
+        if enable is not None:
+            enable(activation_checkpointing_kwargs={"use_reentrant": False})
+        else:
+            model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     # With a cache, packed samples in one row would attend to each other; training never wants one.
     model.config.use_cache = False
     return model
@@ -98,9 +103,9 @@ def load_decoder(path: str | Path, *, dtype: torch.dtype, attn_implementation: s
         return Emu3ForCausalLM.from_pretrained(path, **kwargs)
     if model_type == "emu3":
         text = Emu3Config.from_pretrained(path).text_config
-        return Emu3ForCausalLM.from_pretrained(
-            path, config=text, key_mapping={r"^model\.text_model\.": "model."}, **kwargs
-        )
+        # transformers 5 saves the decoder as text_model.{model,lm_head}.*; 4.x conversions as model.text_model.*
+        mapping = {r"^text_model\.": "", r"^model\.text_model\.": "model."}
+        return Emu3ForCausalLM.from_pretrained(path, config=text, key_mapping=mapping, **kwargs)
     raise ValueError(
         f"model.path={path}: model_type {model_type!r} is not an Emu3 checkpoint (emu3, emu3_text_model)"
     )

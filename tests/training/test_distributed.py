@@ -26,7 +26,7 @@ TIMEOUT_S = 300  # imports + (first time) DeepSpeed's ~30 s shm-op JIT build + a
 def cfg_args(smoke: str, out: str, *extra: str) -> list[str]:
     return [
         "--output_dir", out, "--data.shard_dir", smoke, "--eval.holdout_episodes", "1", "--eval.every_steps", "0",
-        "--logging.every_steps", "1", "--logging.wandb_mode", "offline", *extra,
+        "--logging.every_steps", "1", "--logging.wandb_mode", "offline", "--data.seq_len", "512", *extra,
     ]  # fmt: skip
 
 

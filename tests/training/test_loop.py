@@ -22,6 +22,7 @@ from omnisat_train.training.checkpoint import read_manifest
 from omnisat_train.training.config import parse_cli
 from omnisat_train.training.metrics import read_metrics_jsonl
 
+ROOT = Path(__file__).resolve().parents[2]
 STEPS = 4
 
 
@@ -40,7 +41,7 @@ def smoke_cfg(smoke_dir: Path, out: Path, *args: str):
         "--output_dir", str(out), "--data.shard_dir", str(smoke_dir), "--train.max_steps", str(STEPS),
         "--train.micro_batch_size", "2", "--train.global_batch_size", "4", "--train.warmup_steps", "1",
         "--eval.every_steps", "0", "--eval.holdout_episodes", "1", "--checkpoint.every_steps", "2",
-        "--logging.every_steps", "1", "--logging.wandb_mode", "offline", *args,
+        "--logging.every_steps", "1", "--logging.wandb_mode", "offline", "--data.seq_len", "512", *args,
     ])  # fmt: skip
 
 
@@ -271,3 +272,94 @@ def test_another_action_tokenizer_gets_its_own_shards(smoke_dir, tmp_path):
     assert read_manifest(result.checkpoint)["action_tokenizer_content_hash"] == other.content_hash
     vocab = json.loads((result.checkpoint / "pretrained_model" / "action_vocab.json").read_text())
     assert vocab["size"] == other.vocab_size and vocab["content_hash"] == other.content_hash
+
+
+@pytest.mark.slow
+def test_deepspeed_zero2_in_one_process_resumes_exactly(smoke_dir, tmp_path, monkeypatch):
+    """The same SIGTERM + resume through DeepSpeed ZeRO-2 with bf16, in this process: the engine's shards hold
+    the fp32 master weights and Adam moments; the loss sequence is the straight run's."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {"RANK": "0", "LOCAL_RANK": "0", "WORLD_SIZE": "1", "LOCAL_WORLD_SIZE": "1", "MASTER_ADDR": "127.0.0.1",
+           "MASTER_PORT": str(port), "DS_ACCELERATOR": "cpu"}  # fmt: skip
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.delenv("ACCELERATE_USE_CPU", raising=False)  # it would silently turn DeepSpeed into DDP
+    ds = (
+        "--distributed.deepspeed_config",
+        str(ROOT / "launch" / "ds_zero2.json"),
+        "--train.mixed_precision",
+        "bf16",
+    )
+    try:
+        straight = loop.train(smoke_cfg(smoke_dir, tmp_path / "straight", *ds))
+        first = loop.train(smoke_cfg(smoke_dir, tmp_path / "resumed", *ds), on_step=sigterm_at(2))
+        second = loop.train(smoke_cfg(smoke_dir, tmp_path / "resumed", *ds, "--resume"))
+    finally:
+        # DeepSpeed initialized a process group; later tests in this process expect none.
+        if torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+    assert straight.status == "completed" and first.status == "preempted" and second.status == "completed"
+    assert first.losses + second.losses == straight.losses and straight.losses[-1] < straight.losses[0]
+    state = second.checkpoint / "training_state"
+    assert list(
+        (state / "deepspeed" / "state").glob("*optim_states.pt")
+    )  # DeepSpeed's own (torch.save) format
+    assert not (state / "optimizer_state.safetensors").exists()
+    progress = json.loads((state / "progress.json").read_text())
+    assert progress["distributed_type"].endswith("DEEPSPEED") and progress["step"] == STEPS
+
+
+@pytest.mark.parametrize("layout", ["transformers5", "converted4x"])
+def test_full_emu3_checkpoint_loads_its_text_decoder(tmp_path, layout):
+    """model.path may be a whole Emu3ForConditionalGeneration (text decoder + VQ-VAE): the decoder's weights are
+    taken exactly, under either key layout (transformers 5 ``text_model.model.*``, 4.x conversions
+    ``model.text_model.*``), and the VQ-VAE is left out."""
+    from safetensors.torch import save_file
+    from transformers import Emu3Config, Emu3ForConditionalGeneration, Emu3TextConfig, Emu3VQVAEConfig
+
+    text = Emu3TextConfig(
+        vocab_size=512, hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
+        num_key_value_heads=2, max_position_embeddings=256, pad_token_id=0, bos_token_id=1, eos_token_id=2,
+        attention_dropout=0.0,
+    )  # fmt: skip
+    vq = Emu3VQVAEConfig(
+        codebook_size=64, embed_dim=4, latent_channels=4, base_channels=32, channel_multiplier=[1, 1],
+        num_res_blocks=1, attn_resolutions=[], temporal_downsample_factor=2, hidden_size=32, num_attention_heads=1,
+    )  # fmt: skip
+    vocabulary_map = {
+        "<image>": 3,
+        "<|extra_200|>": 4,
+        **{f"<|visual token {i:06d}|>": 10 + i for i in range(64)},
+    }
+    torch.manual_seed(0)
+    full = Emu3ForConditionalGeneration(
+        Emu3Config(vq_config=vq, text_config=text, vocabulary_map=vocabulary_map)
+    )
+    full.save_pretrained(tmp_path)
+    saved = load_file(tmp_path / "model.safetensors")
+    expected = {k.removeprefix("text_model."): v for k, v in saved.items() if k.startswith("text_model.")}
+    if layout == "converted4x":
+        renamed = {("model.text_model." + k[len("text_model.model.") :] if k.startswith("text_model.model.")
+                    else k.removeprefix("text_model.")): v for k, v in saved.items()}  # fmt: skip
+        save_file(renamed, str(tmp_path / "model.safetensors"), metadata={"format": "pt"})
+
+    model = loop.load_decoder(tmp_path, dtype=torch.float32, attn_implementation="sdpa")
+    assert type(model).__name__ == "Emu3ForCausalLM" and model.config.vocab_size == 512
+    got = model.state_dict()
+    assert got.keys() == expected.keys() and all(torch.equal(got[k], expected[k]) for k in expected)
+
+
+def test_gradient_checkpointing_and_bf16_autocast(smoke_dir, tmp_path, straight):
+    """Recomputing activations in backward changes nothing; bf16 autocast (fp32 master weights) stays close."""
+    ckpt = loop.train(
+        smoke_cfg(smoke_dir, tmp_path / "gc", "--model.gradient_checkpointing"), on_step=sigterm_at(2)
+    )
+    assert ckpt.losses == pytest.approx(straight.losses[:2], rel=1e-6)
+    bf16 = loop.train(
+        smoke_cfg(smoke_dir, tmp_path / "bf16", "--train.mixed_precision", "bf16"), on_step=sigterm_at(2)
+    )
+    assert bf16.losses == pytest.approx(straight.losses[:2], rel=2e-2) and bf16.losses != straight.losses[:2]
