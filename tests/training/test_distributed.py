@@ -165,19 +165,34 @@ def test_two_rank_ddp_equals_one_rank_with_twice_the_micro_batch(smoke_dir, tmp_
                                              "--train.global_batch_size", "8")))  # fmt: skip
         assert run.launch["num_processes"] == 1 and run.accelerator.gradient_accumulation_steps == 2
         rows = fixed_rows(run)
+        # Ground truth: the loss of all 8 rows as one batch, plain backward, no accelerate, no division.
+        from omnisat_train.loss import TargetCounts, vla_loss
+
+        module = run.accelerator.unwrap_model(run.model)
+        whole = run.collate(rows)
+        plain = vla_loss(
+            module, whole, TargetCounts.from_batches([whole], len(run.embodiments)), run.loss_config
+        )
+        plain.loss.backward()
+        reference = {name: p.grad.detach().clone() for name, p in module.named_parameters()}
+        module.zero_grad(set_to_none=True)
         loss, norm, grads = one_step(run, [rows[0:2] + rows[4:6], rows[2:4] + rows[6:8]])
     finally:
         AcceleratorState._reset_state(reset_partial_state=True)
         GradientState._reset_state()
 
-    assert reports[0]["loss"] == pytest.approx(loss, rel=1e-6)
+    assert reports[0]["loss"] == pytest.approx(loss, rel=1e-6) and loss == pytest.approx(
+        float(plain.share), rel=1e-6
+    )
     assert reports[0]["grad_norm"] == pytest.approx(norm, rel=1e-5)
     two = load_file(tmp_path / "two" / "grads_world2.safetensors")
-    assert two.keys() == grads.keys() and len(grads) > 10
-    for name, g in grads.items():
-        # Equal up to fp32 summation order (ranks reduce in another order than one process accumulates).
-        err = float((two[name] - g).abs().max())
-        assert err <= 1e-5 * float(g.abs().max()) + 1e-10, (name, err)
+    assert two.keys() == grads.keys() == reference.keys() and len(grads) > 10
+    for name, g in reference.items():
+        # GA x 2 ranks, GA x 1 rank and one plain batch: the same gradient up to fp32 summation order, so the
+        # 1/GA of accelerate and the 1/world of DDP are undone exactly once.
+        for other in (grads[name], two[name]):
+            err = float((other - g).abs().max())
+            assert err <= 1e-5 * float(g.abs().max()) + 1e-10, (name, err)
 
 
 @pytest.mark.slow
