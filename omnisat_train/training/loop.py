@@ -451,7 +451,16 @@ class TrainingRun:
         self.last_checkpoint: Path | None = None
         self.last_eval: dict[str, float] = {}
         self.window = _Window(self.embodiments, self.loss_config)
-        self.totals = {"tokens": 0, "capacity": 0, "seconds": 0.0, "steps": 0}
+        self.totals = {
+            "tokens": 0,
+            "capacity": 0,
+            "seconds": 0.0,
+            "steps": 0,
+            "eval_s": 0.0,
+            "checkpoint_s": 0.0,
+        }
+        self.t_loop = time.perf_counter()
+        self.first_step = self.progress.step + 1
         bar = _progress_bar(self.main, self.progress.step, self.total_steps)
         batches = iter(self.loader)
         self.model.train()
@@ -519,9 +528,6 @@ class TrainingRun:
         self.window.add(out, seconds, capacity)
         for k, v in (("tokens", out.tokens), ("capacity", capacity), ("seconds", seconds), ("steps", 1)):
             self.totals[k] += v
-        if p.step == 1:
-            self.totals["loss_start"] = out.loss
-        self.totals["loss_end"] = out.loss
         bar.update(1)
         bar.set_postfix(loss=f"{out.loss:.3f}")
 
@@ -645,6 +651,7 @@ class TrainingRun:
         )  # fmt: skip
         self.model.train()
         report.metrics["perf/eval_s"] = time.perf_counter() - t0
+        self.totals["eval_s"] += report.metrics["perf/eval_s"]
         self.logger.log(report.metrics, step=step)
         if self.main:
             for traj in report.trajectories:
@@ -661,8 +668,8 @@ class TrainingRun:
     def _save(self) -> None:
         from omnisat_train.training.checkpoint import save_checkpoint
 
-        d = self.data
-        p = self.progress
+        t0 = time.perf_counter()
+        d, p = self.data, self.progress
         p.data_state = {"loader": self.loader.state_dict()}
         extra: dict[str, Any] = {
             "action_vocab.json": self.vocab.to_dict(),
@@ -675,6 +682,7 @@ class TrainingRun:
             scheduler=self.scheduler, extra_files=extra, run_config=config_to_dict(self.cfg),
             action_tokenizer_hash=self.vocab.content_hash, keep_last=self.cfg.checkpoint.keep_last,
         )  # fmt: skip
+        self.totals["checkpoint_s"] += time.perf_counter() - t0
         if self.main:
             log.info("checkpoint %s", self.last_checkpoint)
 
@@ -696,40 +704,52 @@ class TrainingRun:
 
     # ---- the end -------------------------------------------------------------------------------------------
     def _summary(self, result: TrainResult) -> dict[str, float]:
+        """Totals of this process's run (a resumed run counts from where it resumed)."""
         t = self.totals
         out = {
             "steps": float(result.step),
+            "first_step": float(self.first_step),
             "wall_s": time.perf_counter() - self.t_start,
+            "setup_s": self.t_loop - self.t_start,
             "train_s": t["seconds"],
+            "eval_s": t["eval_s"],
+            "checkpoint_s": t["checkpoint_s"],
             "tokens_per_s": t["tokens"] / t["seconds"] if t["seconds"] else 0.0,
             "packing_efficiency": t["tokens"] / t["capacity"] if t["capacity"] else 0.0,
             "nonfinite_steps": float(self.progress.nonfinite_total),
         }
-        for k in ("loss_start", "loss_end"):
-            if k in t:
-                out[k] = t[k]
+        finite = [x for x in result.losses if math.isfinite(x)]
+        if finite:
+            k = min(5, len(finite))
+            out.update(loss_start=finite[0], loss_end=finite[-1], loss_start_mean5=float(np.mean(finite[:k])),
+                       loss_end_mean5=float(np.mean(finite[-k:])))  # fmt: skip
         return out
 
     def _summary_lines(self, result: TrainResult) -> list[str]:
-        s = result.summary
+        s, name = result.summary, f"[{self.cfg.name}]"
+        kind = self.launch["distributed_type"]
+        where = "1 process" if self.world == 1 and kind == "NO" else f"{self.world} process(es), {kind}"
         lines = [
-            f"[{self.cfg.name}] {result.status}: step {result.step}/{self.total_steps} on {self.world} "
-            f"{self.launch['distributed_type']} process(es) in {s['wall_s']:.1f} s (training {s['train_s']:.1f} s)"
+            f"{name} {result.status}: step {result.step}/{self.total_steps} on {where} in {s['wall_s']:.1f} s "
+            f"(setup incl. data {s['setup_s']:.1f} s, training {s['train_s']:.1f} s, eval {s['eval_s']:.1f} s, "
+            f"checkpoints {s['checkpoint_s']:.1f} s)"
         ]
         if "loss_start" in s:
             lines.append(
-                f"[{self.cfg.name}] loss: {s['loss_start']:.4f} at step 1 -> {s['loss_end']:.4f} at step {result.step}"
+                f"{name} loss: {s['loss_start']:.4f} at step {int(s['first_step'])} -> {s['loss_end']:.4f} at step "
+                f"{result.step} (mean of the first / last 5 steps: {s['loss_start_mean5']:.4f} -> "
+                f"{s['loss_end_mean5']:.4f})"
             )
         lines.append(
-            f"[{self.cfg.name}] throughput: {s['tokens_per_s']:,.0f} tokens/s, packing efficiency "
+            f"{name} throughput: {s['tokens_per_s']:,.0f} tokens/s, packing efficiency "
             f"{s['packing_efficiency']:.3f}, non-finite steps skipped: {int(s['nonfinite_steps'])}"
         )
         ev = {k: v for k, v in result.eval.items() if k.startswith(("eval/mae", "eval/acc", "eval/invalid"))}
         if ev:
-            lines.append(f"[{self.cfg.name}] eval (held-back episodes): {_fmt(ev)}")
-        lines.append(f"[{self.cfg.name}] checkpoint: {result.checkpoint}")
+            lines.append(f"{name} eval (held-back episodes): {_fmt(ev)}")
+        lines.append(f"{name} checkpoint: {result.checkpoint}")
         if result.message:
-            lines.append(f"[{self.cfg.name}] {result.message}")
+            lines.append(f"{name} {result.message}")
         return lines
 
 
