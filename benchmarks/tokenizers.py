@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -43,6 +44,8 @@ from omnisat_train.tokenizer.normalize import NormStats, RunningStats
 
 RESULTS = Path(__file__).resolve().parent / "results"
 THROUGHPUT_BATCH = 4096
+#: Where :func:`measure` appends every record as a JSON line (``<out>/tokenizers[_quick].partial.jsonl``).
+PARTIAL: Path | None = None
 #: The reference FAST processor on the synthetic set (peer-tokenizers.md §4): scale 10, vocab 2048.
 REFERENCE_FAST = {"tokens_mean": 19.5, "mae_norm": 1.03e-2}
 
@@ -118,6 +121,7 @@ def _errors(data: dict, truth: np.ndarray, decoded: np.ndarray) -> dict[str, Any
         "max_err": float(en[..., coded].max()),
         "group_mae_norm": {g: float(en[..., list(d)].mean()) for g, d in lay.groups.items()},
         "group_mae_orig": {g: float(eo[..., list(d)].mean()) for g, d in lay.groups.items()},
+        "group_max_err": {g: float(en[..., list(d)].max()) for g, d in lay.groups.items()},
         "_per_chunk_mae": en[..., coded].mean(axis=(1, 2)),
     }
 
@@ -187,6 +191,9 @@ def measure(
     t2 = time.perf_counter()
     rec["encode_chunks_per_s"] = THROUGHPUT_BATCH / (t1 - t0)
     rec["decode_chunks_per_s"] = THROUGHPUT_BATCH / (t2 - t1)
+    if PARTIAL is not None:  # one JSON line per record as it is made: a long run that dies keeps its results
+        with PARTIAL.open("a") as f:
+            f.write(json.dumps(rec) + "\n")
     return rec
 
 
@@ -247,13 +254,26 @@ def omnisat_grid(quick: bool, steps: int, T: int) -> list[tuple[str, Any]]:
         }
         return OmniSATConfig(num_ctrl=n, num_levels=lv, groups=groups, **{**fast, **kw})
 
-    grid = [(f"OmniSAT N{n} L{lv}", cfg(n, lv)) for n in (4, 6, 8, 10, 12) for lv in (1, 2, 4, 8)]
+    def grip_t(n: int, lv: int, **kw) -> Any:  # gripper: one degree-0 segment per step (N = T), one level
+        return cfg(n, lv, grip=GroupConfig(64, 0, num_ctrl=T, num_levels=1), **kw)
+
+    # First the configurations the defaults are picked from (a run cut short still has them), then the sweeps.
+    grid = [("OmniSAT paper", preset("paper", **fast))]
+    grid += [
+        (f"OmniSAT N{n} L{lv} grip-N{T} grip-L1", grip_t(n, lv))
+        for n, lv in ((8, 4), (12, 4), (12, 8), (12, 2))
+    ]
+    # Variable rate (residual_tol): stop coding a DoF once its control-point residual is within tol.
+    grid += [(f"OmniSAT N{n} L8 grip-N{T} grip-L1 tol{t:g}", grip_t(n, 8, residual_tol=t))
+             for n in (12, 16) for t in (0.01, 0.02, 0.04)]  # fmt: skip
+    grid += [(f"OmniSAT N{n} L{lv}", cfg(n, lv)) for n in (4, 6, 8, 10, 12) for lv in (1, 2, 4, 8)]
+    grid += [(f"OmniSAT N{n} L4 grip-N{T} grip-L1 mlp", grip_t(n, 4, encoder="mlp")) for n in (8, 12)]
+    grid += [("OmniSAT N8 L4 mlp", cfg(encoder="mlp"))]
     # Codebook size per level (paper Table 6); 1024 needs a larger BPE vocab for its 2112-symbol alphabet.
     grid += [
         (f"OmniSAT N8 L4 K{k}", cfg(pos=k, bpe_vocab_size=2048 if k < 1024 else 4096))
         for k in (64, 128, 512, 1024)
     ]
-    grid += [(f"OmniSAT N{n} L4 mlp", cfg(n, encoder="mlp")) for n in (8, 12)]
     grid += [(f"OmniSAT N8 L{lv} level_major", cfg(lv=lv, order="level_major")) for lv in (4, 8)]
     grid += [("OmniSAT N8 L2 group_level", cfg(lv=2, symbol_map="group_level")),
              ("OmniSAT N8 L4 group_level v4096", cfg(symbol_map="group_level", bpe_vocab_size=4096)),
@@ -261,18 +281,11 @@ def omnisat_grid(quick: bool, steps: int, T: int) -> list[tuple[str, Any]]:
     # 512 is below the 576-symbol alphabet of 256/256/64 codes: halve the codebooks to fit it.
     grid += [("OmniSAT N8 L4 bpe-off", cfg(bpe_vocab_size=None)), ("OmniSAT N8 L4 v1024", cfg(bpe_vocab_size=1024)),
              ("OmniSAT N8 L4 K128 v512", cfg(pos=128, bpe_vocab_size=512))]  # fmt: skip
-    # Gripper handling: more degree-0 segments (one per step at N=T: every switch time representable), fewer levels.
-    grid += [(f"OmniSAT N8 L4 grip-N{g}", cfg(grip=GroupConfig(64, 0, num_ctrl=g))) for g in (T // 2, T)]
-    grid += [(f"OmniSAT N{n} L4 grip-N{T} grip-L1", cfg(n, grip=GroupConfig(64, 0, num_ctrl=T, num_levels=1)))
-             for n in (8, 12)]  # fmt: skip
-    grid += [
-        (f"OmniSAT N12 L8 grip-N{T} grip-L1", cfg(12, 8, grip=GroupConfig(64, 0, num_ctrl=T, num_levels=1)))
-    ]
+    grid += [(f"OmniSAT N8 L4 grip-N{T // 2}", cfg(grip=GroupConfig(64, 0, num_ctrl=T // 2)))]
     # Training length: 5x the steps (convergence check).
     grid += [("OmniSAT N8 L4 5x steps", cfg(steps=5 * steps))]
     # The old protocol: fit on the stride-10 train chunks only (10x fewer windows), the control for "more data".
     grid += [("OmniSAT N8 L4 stride10-fit", cfg())]
-    grid += [("OmniSAT paper", preset("paper", **fast))]
     return grid
 
 
@@ -284,6 +297,7 @@ def _omnisat_fit_settings(steps: int) -> dict[str, Any]:
         "kmeans_init_chunks": 4096,
         "kmeans_iters": 10,
         "val_fraction": 0.0,
+        "bpe_train_chunks": 20_000,
     }
 
 
@@ -393,6 +407,12 @@ def markdown(records: list[dict], splits: dict[str, str], args: argparse.Namespa
                       for r in rows]  # fmt: skip
             lines.append("")
             continue
+        if ds in DATASETS:
+            lines += [
+                "Matched error (Pareto front of each family at the dataset's T, interpolated log-log):",
+                "",
+            ]
+            lines += matched_table(records, ds)
         groups = list(rows[0]["group_mae_orig"])
         lines.append(
             "| method | T | tokens mean (p99/max) | values/tok | steps/tok | MAE norm | MAE unclipped | clip% | max err | "
@@ -411,6 +431,62 @@ def markdown(records: list[dict], splits: dict[str, str], args: argparse.Namespa
             )
         lines.append("")
     return "\n".join(lines)
+
+
+#: MAE targets (normalized units) of the matched-error table.
+MAE_TARGETS = (3e-2, 2e-2, 1e-2, 5e-3)
+
+
+def family(method: str) -> str:
+    """Method family for the fronts: FAST (reference order), FAST-dofmajor, BEAST, Binning, OmniSAT, OmniSAT-pooled,
+    OmniSAT-paper (the paper preset, always reported on its own)."""
+    head = method.split()[0]
+    if head == "FAST-refsplit":
+        return "FAST"
+    if method.endswith("paper"):
+        return head + "-paper" if head == "OmniSAT" else head
+    return head
+
+
+def front(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Pareto front of (values/token, MAE): keep a point if no other has both more values/token and lower MAE."""
+    pts = sorted(points, key=lambda p: (p[1], -p[0]))  # by MAE ascending
+    out: list[tuple[float, float]] = []
+    for vpt, mae in pts:
+        if not out or vpt > out[-1][0]:
+            out.append((vpt, mae))
+    return out
+
+
+def at_mae(points: list[tuple[float, float]], target: float) -> str:
+    """Values/token the family's front reaches at ``target`` MAE (log-log interpolation, no extrapolation):
+    '-' if it never gets that low, '>=x' if even its coarsest point is below the target."""
+    f = front(points)
+    if not f or f[0][1] > target:
+        return "-"
+    if f[-1][1] <= target:
+        return f">={f[-1][0]:.1f}"
+    for (v0, m0), (v1, m1) in itertools.pairwise(f):
+        if m0 <= target <= m1:
+            w = 0.0 if m1 == m0 else math.log(target / m0) / math.log(m1 / m0)
+            return f"{math.exp(math.log(v0) + w * math.log(v1 / v0)):.1f}"
+    return "-"
+
+
+def matched_table(records: list[dict], ds: str) -> list[str]:
+    rows = [r for r in records if r["dataset"] == ds and r["horizon"] == DATASETS[ds]["T"]]
+    fams = list(dict.fromkeys(family(r["method"]) for r in rows))
+    lines = ["| family: values/token at test MAE = | " + " | ".join(f"{t:g}" for t in MAE_TARGETS)
+             + " | lowest MAE (its values/token) |", "|---|" + "---|" * (len(MAE_TARGETS) + 1)]  # fmt: skip
+    for fam in fams:
+        pts = [(r["values_per_token"], r["mae_norm"]) for r in rows if family(r["method"]) == fam]
+        best = min(pts, key=lambda p: p[1])
+        lines.append(
+            f"| {fam} | "
+            + " | ".join(at_mae(pts, t) for t in MAE_TARGETS)
+            + f" | {best[1]:.3g} ({best[0]:.2f}) |"
+        )
+    return [*lines, ""]
 
 
 def pareto_plot(records: list[dict], ds: str, path: Path) -> None:
@@ -478,9 +554,13 @@ def _omnisat_record(data: dict, label: str, cfg: Any, tok: Any, fit_s: float) ->
 def run_omnisat_grid(data: dict, quick: bool, steps: int, only: set[str] | None = None) -> list[dict]:
     out = []
     grid = omnisat_grid(quick, steps, data["T"])
+    labels = {label for label, _ in grid}
     for label, cfg in grid:
         if only is not None and label not in only:
             continue
+        without_grip = " ".join(w for w in label.split() if not w.startswith("grip-"))
+        if "gripper" not in data["layout"].groups and without_grip != label and without_grip in labels:
+            continue  # no gripper: the same tokenizer as the grid's entry without the gripper setting
         try:
             tok, fit_s = fit_omnisat(data, cfg, stride10=label.endswith("stride10-fit"))
         except ValueError as e:  # e.g. an alphabet larger than the BPE vocab
@@ -533,6 +613,8 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     tag = "_quick" if args.quick else ""
     t_start = time.perf_counter()
+    global PARTIAL
+    PARTIAL = args.out / f"tokenizers{tag}.partial.jsonl"
 
     records: list[dict] = []
     if args.merge:
@@ -585,6 +667,10 @@ def main() -> None:
                         tok, fit_s = fit_omnisat(data, cfg)
                         records.append(_omnisat_record(data, label, cfg, tok, fit_s))
     if not args.quick and "omnisat" in methods and "speed" in sweeps and "robosuite" in datas:
+        # Throughput of FAST and OmniSAT back to back in one quiet process (the grid's numbers share the CPU).
+        records += run_baselines(
+            datas["robosuite"], False, {"fast"}, {"FAST s10 v2048", "FAST-dofmajor s10 v2048"}
+        )
         records.append(fit_speed(datas["robosuite"]))
 
     write_outputs(records, args, tag)
@@ -595,8 +681,8 @@ def fit_speed(data: dict) -> dict:
     """Fit the default configuration on 1M sampled chunks (batch 8192) and measure it like every other record."""
     from omnisat_train.tokenizer.config import OmniSATConfig
 
-    cfg = OmniSATConfig(steps=math.ceil(1_000_000 / 8192), batch_size=8192, val_fraction=0.0)
-    tok, fit_s = fit_omnisat(data, cfg)
+    cfg = OmniSATConfig(steps=math.ceil(1_000_000 / 8192), batch_size=8192)
+    tok, fit_s = fit_omnisat(data, cfg)  # the full fit: k-means init, EMA steps, BPE, the fit report
     rec = _omnisat_record(data, "OmniSAT default fit-1M", cfg, tok, fit_s)
     rec["fit_chunks"] = cfg.steps * cfg.batch_size
     return rec
@@ -606,7 +692,13 @@ def merge_records(paths: list[Path]) -> list[dict]:
     merged: dict[tuple, dict] = {}
     for path in paths:
         if path.exists():
-            for r in json.loads(path.read_text()):
+            text = path.read_text()
+            rows = (
+                [json.loads(x) for x in text.splitlines() if x]
+                if path.suffix == ".jsonl"
+                else json.loads(text)
+            )
+            for r in rows:
                 merged[(r["dataset"], r["method"], r.get("horizon"))] = r
     return list(merged.values())
 

@@ -15,10 +15,20 @@ class GroupConfig:
     """Codes per residual level."""
     degree: int = 3
     """B-spline degree (0 = piecewise constant, the paper's gripper setting)."""
-    num_ctrl: int | None = None
-    """Control points per DoF; None takes :attr:`OmniSATConfig.num_ctrl`."""
+    num_ctrl: int | Literal["chunk_len"] | None = None
+    """Control points per DoF; None takes :attr:`OmniSATConfig.num_ctrl`; ``"chunk_len"`` one per fitted step (a
+    degree-0 gripper then represents every switch time exactly)."""
     num_levels: int | None = None
     """Residual levels of this group; None takes :attr:`OmniSATConfig.num_levels` (a binary gripper needs fewer)."""
+
+
+def _paper_groups() -> dict[str, GroupConfig]:
+    """The paper's part groups: 256/256/64 codes, cubic position/rotation, piecewise-constant gripper."""
+    return {
+        "position": GroupConfig(codebook_size=256, degree=3),
+        "rotation": GroupConfig(codebook_size=256, degree=3),
+        "gripper": GroupConfig(codebook_size=64, degree=0),
+    }
 
 
 def _default_groups() -> dict[str, GroupConfig]:
@@ -46,6 +56,10 @@ class OmniSATConfig:
     # --- residual VQ ---
     num_levels: int = 8
     """Residual levels L per group."""
+    residual_tol: float | None = None
+    """Variable-rate RVQ: a DoF whose residual before a level has RMS <= this (over its N codeword entries,
+    normalized units) gets that level's zero code (code 0, pinned to the zero vector), so smooth or idle DoFs end
+    in runs of one symbol that BPE merges; None codes every level."""
     encoder: Literal["identity", "mlp"] = "identity"
     """``identity`` quantizes control points directly; ``mlp`` learns a residual MLP encoder/decoder per group
     (the paper's RVQ-VAE)."""
@@ -105,14 +119,17 @@ class OmniSATConfig:
 
     def group(self, name: str) -> GroupConfig:
         g = self.groups.get(name, self.default_group)
-        return dataclasses.replace(
-            g, num_ctrl=g.num_ctrl or self.num_ctrl, num_levels=g.num_levels or self.num_levels
-        )
+        n = self.chunk_len if g.num_ctrl == "chunk_len" else g.num_ctrl or self.num_ctrl
+        return dataclasses.replace(g, num_ctrl=n, num_levels=g.num_levels or self.num_levels)
 
     def __post_init__(self) -> None:
         if self.num_levels < 1:
             raise ValueError(f"num_levels must be >= 1, got {self.num_levels}")
         for name, g in {**self.groups, "default_group": self.default_group}.items():
+            if isinstance(g.num_ctrl, str) and g.num_ctrl != "chunk_len":
+                raise ValueError(
+                    f"group {name!r}: num_ctrl must be an int, 'chunk_len' or None, got {g.num_ctrl!r}"
+                )
             if g.num_levels is not None and g.num_levels < 1:
                 raise ValueError(f"group {name!r}: num_levels must be >= 1, got {g.num_levels}")
         if self.order not in ("dof_major", "level_major"):
@@ -121,6 +138,8 @@ class OmniSATConfig:
             raise ValueError(f"symbol_map must be 'group' or 'group_level', got {self.symbol_map!r}")
         if self.encoder not in ("identity", "mlp"):
             raise ValueError(f"encoder must be 'identity' or 'mlp', got {self.encoder!r}")
+        if self.residual_tol is not None and self.residual_tol <= 0:
+            raise ValueError(f"residual_tol must be > 0 or None, got {self.residual_tol}")
         if not 0 <= self.layer_dropout < 1:
             raise ValueError(f"layer_dropout must be in [0, 1), got {self.layer_dropout}")
         if self.chunk_len < 2 or any(t < 2 for t in self.extra_chunk_lens):
@@ -152,11 +171,7 @@ PRESETS: dict[str, OmniSATConfig] = {
     "default": OmniSATConfig(),
     "paper": OmniSATConfig(
         num_ctrl=8,
-        groups={
-            "position": GroupConfig(256, 3),
-            "rotation": GroupConfig(256, 3),
-            "gripper": GroupConfig(64, 0),
-        },
+        groups=_paper_groups(),
         num_levels=8,
         encoder="mlp",
         order="dof_major",
@@ -164,6 +179,7 @@ PRESETS: dict[str, OmniSATConfig] = {
     ),
     # Small and fast: tests, CPU smoke runs.
     "tiny": OmniSATConfig(
+        groups=_paper_groups(),
         num_ctrl=6,
         num_levels=4,
         steps=30,

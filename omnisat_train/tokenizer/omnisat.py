@@ -120,6 +120,7 @@ class OmniSATTokenizer:
                 decay=config.ema_decay,
                 dead_code_threshold=config.dead_code_threshold,
                 layer_dropout=config.layer_dropout,
+                residual_tol=config.residual_tol,
             )
             make = (
                 (lambda n: ResidualMLP(n, config.encoder_hidden))

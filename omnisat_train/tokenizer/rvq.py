@@ -50,8 +50,11 @@ def _np(x: torch.Tensor) -> np.ndarray:
     return (x if x.dtype in (torch.float32, torch.float64) else x.float()).numpy()
 
 
-def rvq_encode_np(x: np.ndarray, codebooks: np.ndarray) -> np.ndarray:
-    """Greedy residual encode in numpy, block by block through all levels: ``[M, d], [L, K, d] -> [M, L]``."""
+def rvq_encode_np(x: np.ndarray, codebooks: np.ndarray, tol: float | None = None) -> np.ndarray:
+    """Greedy residual encode in numpy, block by block through all levels: ``[M, d], [L, K, d] -> [M, L]``.
+
+    ``tol``: a residual whose RMS is <= tol gets code 0 (the zero codeword, see ``ResidualVQ.residual_tol``).
+    """
     num_levels = len(codebooks)
     cbt = np.ascontiguousarray(-2 * codebooks.transpose(0, 2, 1))  # [L, d, K]
     c2 = (codebooks * codebooks).sum(2)  # [L, K]
@@ -62,6 +65,8 @@ def rvq_encode_np(x: np.ndarray, codebooks: np.ndarray) -> np.ndarray:
             d = r @ cbt[lvl]
             d += c2[lvl]
             idx = d.argmin(1)
+            if tol is not None:
+                idx[np.einsum("ij,ij->i", r, r) <= tol * tol * r.shape[1]] = 0
             out[i : i + NEAREST_BLOCK, lvl] = idx
             if lvl + 1 < num_levels:
                 r -= codebooks[lvl][idx]
@@ -111,8 +116,14 @@ class ResidualVQ(nn.Module):
         eps: float = 1e-5,
         dead_code_threshold: float = 1.0,
         layer_dropout: float = 0.1,
+        residual_tol: float | None = None,
     ) -> None:
         super().__init__()
+        if residual_tol is not None and residual_tol <= 0:
+            raise ValueError(f"residual_tol must be > 0 or None, got {residual_tol}")
+        # With a tolerance, code 0 of every level is pinned to the zero vector and used for every residual whose
+        # RMS is already <= tol: "nothing left to code" costs one frequent symbol that BPE merges into runs.
+        self.residual_tol = residual_tol
         self.dim, self.codebook_size, self.num_levels = dim, codebook_size, num_levels
         self.decay, self.eps = decay, eps
         self.dead_code_threshold, self.layer_dropout = dead_code_threshold, layer_dropout
@@ -137,18 +148,24 @@ class ResidualVQ(nn.Module):
         """
         _check_finite(x, "kmeans_init")
         residual = x.float()
+        zero = self.residual_tol is not None
         for level in range(self.num_levels):
-            k = self.codebook_size
-            if len(residual) < k:  # tiny data: repeat points (with jitter) so every code starts somewhere
-                reps = math.ceil(k / len(residual))
-                residual_k = residual.repeat(reps, 1)
+            k = self.codebook_size - zero
+            # Only residuals above the tolerance need codewords (the rest take the zero code).
+            todo = residual[~self._small(residual)] if zero else residual
+            todo = todo if len(todo) else residual
+            if len(todo) < k:  # tiny data: repeat points (with jitter) so every code starts somewhere
+                reps = math.ceil(k / len(todo))
+                residual_k = todo.repeat(reps, 1)
                 residual_k = residual_k + 1e-4 * torch.randn(residual_k.shape, generator=generator)
             else:
-                residual_k = residual
+                residual_k = todo
             centers = kmeans(residual_k, k, iters=iters, generator=generator)
+            if zero:
+                centers = torch.cat([centers.new_zeros(1, self.dim), centers])
             self.codebooks[level] = centers
-            assign = _nearest(residual, centers)
-            counts = torch.bincount(assign, minlength=k).float()
+            assign = self._select(residual, centers)
+            counts = torch.bincount(assign, minlength=self.codebook_size).float()
             # EMA state consistent with the init (avoids the embed_avg/cluster_size mismatch of lucidrains#66).
             per_batch = (batch_items or len(residual)) / len(residual)
             self.ema_count[level] = (counts * per_batch).clamp(min=self.eps)
@@ -162,15 +179,26 @@ class ResidualVQ(nn.Module):
         """``[M, dim]`` -> codes ``[M, L]`` (all levels, deterministic)."""
         _check_finite(x, "ResidualVQ.encode")
         if x.device.type == "cpu":
-            return torch.from_numpy(rvq_encode_np(_np(x), _np(self.codebooks)))
+            return torch.from_numpy(rvq_encode_np(_np(x), _np(self.codebooks), self.residual_tol))
         residual = x
         codes = []
         for level in range(self.num_levels):
             cb = self.codebooks[level].to(x.dtype)
-            idx = _nearest(residual, cb)
+            idx = self._select(residual, cb)
             codes.append(idx)
             residual = residual - cb[idx]
         return torch.stack(codes, 1)
+
+    def _small(self, residual: torch.Tensor) -> torch.Tensor:
+        """Rows whose RMS is within the tolerance (all False without one)."""
+        if self.residual_tol is None:
+            return torch.zeros(len(residual), dtype=torch.bool, device=residual.device)
+        return residual.pow(2).mean(1) <= self.residual_tol**2
+
+    def _select(self, residual: torch.Tensor, codebook: torch.Tensor) -> torch.Tensor:
+        """Nearest codeword, or the zero code 0 where the residual is already within the tolerance."""
+        idx = _nearest(residual, codebook)
+        return idx.masked_fill(self._small(residual), 0) if self.residual_tol is not None else idx
 
     def decode(self, codes: torch.Tensor) -> torch.Tensor:
         """Codes ``[M, l]`` with ``l <= L`` -> ``[M, dim]``. A code of -1 means "level missing": contributes 0."""
@@ -211,7 +239,7 @@ class ResidualVQ(nn.Module):
             drop_codes = torch.full_like(codes, -1)
             for level in range(self.num_levels):
                 cb = self.codebooks[level].to(x.dtype)
-                idx = _nearest(residual, cb)
+                idx = self._select(residual, cb)
                 drop_codes[:, level] = torch.where(keep[:, level], idx, -1)
                 residual = residual - cb[idx] * keep[:, level : level + 1]
             q_drop = self.decode(drop_codes).to(x.dtype)
@@ -241,12 +269,17 @@ class ResidualVQ(nn.Module):
             # The next level's residual uses the codewords the codes were assigned with.
             residual = res_in - self.codebooks[level][idx]
             self.codebooks[level] = self.ema_sum[level] / smoothed[:, None]
+            if self.residual_tol is not None:  # the zero code stays zero
+                self.codebooks[level][0] = 0
+                self.ema_sum[level][0] = 0
             self._restart_dead(level, res_in)
 
     @torch.no_grad()
     def _restart_dead(self, level: int, residual_in: torch.Tensor) -> None:
         """Codes used less than ``dead_code_threshold`` times per batch (EMA) restart at random batch residuals."""
         dead = self.ema_count[level] < self.dead_code_threshold
+        if self.residual_tol is not None:
+            dead[0] = False
         n_dead = int(dead.sum())
         if n_dead == 0 or len(residual_in) == 0:
             return

@@ -213,7 +213,7 @@ def test_gripper_segments_and_levels_per_group(panda_episodes, panda_tok, tmp_pa
     """A degree-0 gripper with one segment per step (N = T) and one level: every switch time is representable."""
     base = preset("tiny")
     cfg = dataclasses.replace(
-        base, groups={**base.groups, "gripper": GroupConfig(64, 0, num_ctrl=30, num_levels=1)}
+        base, groups={**base.groups, "gripper": GroupConfig(64, 0, num_ctrl="chunk_len", num_levels=1)}
     )
     tok = OmniSATTokenizer.fit(
         panda_episodes, ActionLayout.single_arm(7), cfg, embodiment="panda", progress=False
@@ -232,5 +232,22 @@ def test_gripper_segments_and_levels_per_group(panda_episodes, panda_tok, tmp_pa
     tok.save_pretrained(tmp_path / "tok")
     again = OmniSATTokenizer.from_pretrained(tmp_path / "tok")
     assert again.encode(sw[:20], "panda") == tok.encode(sw[:20], "panda")
+    assert cfg.group("gripper").num_ctrl == 30 and cfg.group("position").num_ctrl == 6
     with pytest.raises(ValueError, match="num_levels must be >= 1"):
         OmniSATConfig(groups={"gripper": GroupConfig(64, 0, num_levels=0)})
+    with pytest.raises(ValueError, match="num_ctrl must be an int, 'chunk_len' or None"):
+        OmniSATConfig(groups={"gripper": GroupConfig(64, 0, num_ctrl="steps")})
+
+
+def test_residual_tolerance_shortens_streams(panda_episodes, panda_tok, panda_chunks):
+    cfg = dataclasses.replace(preset("tiny"), residual_tol=0.05)
+    tok = OmniSATTokenizer.fit(
+        panda_episodes, ActionLayout.single_arm(7), cfg, embodiment="panda", progress=False
+    )
+    assert tok.codes_per_chunk("panda") == panda_tok.codes_per_chunk("panda")  # fixed stream, cheaper symbols
+    n_tol = np.mean([len(r) for r in tok.encode(panda_chunks, "panda")])
+    n_full = np.mean([len(r) for r in panda_tok.encode(panda_chunks, "panda")])
+    assert n_tol < 0.9 * n_full, (n_tol, n_full)
+    st = tok.stats["panda"]
+    rec = tok.decode(tok.encode(panda_chunks, "panda"), 30, "panda")
+    assert np.abs(st.normalize(rec) - st.normalize(panda_chunks)).mean() < 0.06

@@ -126,3 +126,29 @@ def test_blocked_numpy_search_matches_dense_argmin(ctrl_items):
         residual = residual - vq.codebooks[lvl][idx]
     ref = torch.stack(codes, 1).numpy()
     assert (rvq_encode_np(x.numpy(), vq.codebooks.numpy()) == ref).all(1).mean() > 0.99
+
+
+def test_residual_tolerance_zero_code(ctrl_items):
+    """Variable rate: a residual already within tol takes the pinned zero code 0, at every later level too."""
+    tol = 0.05
+    vq = _rvq(levels=6, residual_tol=tol)
+    vq.kmeans_init(ctrl_items, iters=5)
+    assert (vq.codebooks[:, 0] == 0).all()
+    vq.train()
+    vq(ctrl_items)  # one EMA step keeps the zero code at zero
+    vq.eval()
+    assert (vq.codebooks[:, 0] == 0).all()
+    codes = vq.encode(ctrl_items)
+    for lvl in range(6):
+        rms = (ctrl_items - vq.decode(codes[:, :lvl])).pow(2).mean(1).sqrt()
+        assert (codes[rms <= tol, lvl] == 0).all()
+    zero_share = (codes == 0).float().mean(0)
+    assert zero_share[-1] > max(0.3, zero_share[0]), zero_share  # (code 0 can also be a plain nearest pick)
+    # Coding stops only inside the tolerance: the error stays close to full-rate coding.
+    full = _rvq(levels=6)
+    full.kmeans_init(ctrl_items, iters=5)
+    rms_tol = (ctrl_items - vq.decode(codes)).pow(2).mean(1).sqrt()
+    rms_full = (ctrl_items - full.decode(full.encode(ctrl_items))).pow(2).mean(1).sqrt()
+    assert rms_tol.mean() < rms_full.mean() + tol
+    with pytest.raises(ValueError, match="residual_tol must be > 0"):
+        _rvq(residual_tol=0.0)
