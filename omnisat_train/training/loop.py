@@ -31,6 +31,7 @@ import functools
 import json
 import logging
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -278,6 +279,9 @@ def train(
     smoke data, its own shards are built from the same episodes. ``on_step`` is called after every step."""
     from accelerate.state import AcceleratorState, GradientState
 
+    # Accelerator(deepspeed_plugin=...) exports ACCELERATE_USE_DEEPSPEED=true for the whole process, which the
+    # next run would read as "launched with DeepSpeed".
+    exported = os.environ.get("ACCELERATE_USE_DEEPSPEED")
     try:
         return TrainingRun(cfg, action_tokenizer=action_tokenizer, on_step=on_step).run()
     finally:
@@ -285,6 +289,10 @@ def train(
         # tokenizers, a test) must configure its own. The process group itself stays up for reuse.
         AcceleratorState._reset_state(reset_partial_state=True)
         GradientState._reset_state()
+        if exported is None:
+            os.environ.pop("ACCELERATE_USE_DEEPSPEED", None)
+        else:
+            os.environ["ACCELERATE_USE_DEEPSPEED"] = exported
 
 
 class TrainingRun:
