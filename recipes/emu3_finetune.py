@@ -6,7 +6,8 @@
     python recipes/emu3_finetune.py --help                                       # every field, documented
 
 Exit status: 0 when the run completed, 75 after a SIGTERM/SIGUSR1 checkpoint (requeue with ``--resume``), 1 when
-it stopped on non-finite losses (a checkpoint of the last good weights is written first).
+it stopped on non-finite losses (a checkpoint of the last good weights is written first), 2 when the run directory
+already holds another run (``--resume`` continues it).
 """
 
 import logging
@@ -19,7 +20,11 @@ from omnisat_train.training.loop import train
 
 def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    result = train(parse_cli())
+    try:
+        result = train(parse_cli())
+    except FileExistsError as e:  # the run directory already holds a run: say what to do, no traceback
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return {"completed": 0, "preempted": PREEMPTED_EXIT_CODE}.get(result.status, 1)
 
 

@@ -456,7 +456,7 @@ class TrainingRun:
             )  # fmt: skip
 
         result = TrainResult("completed", self.progress.step, [], self.run_dir, None)
-        self.last_checkpoint: Path | None = None
+        self.last_checkpoint: Path | None = self.checkpoint_to_resume
         self.last_eval: dict[str, float] = {}
         self.window = _Window(self.embodiments, self.loss_config)
         self.totals = {
@@ -496,7 +496,13 @@ class TrainingRun:
         bar.close()
 
         step = self.progress.step
-        if result.status == "completed" and cfg.eval.every_steps and self.last_eval.get("step") != step:
+        trained = self.totals["steps"] > 0  # False when resuming a run that had already finished
+        if (
+            result.status == "completed"
+            and cfg.eval.every_steps
+            and trained
+            and self.last_eval.get("step") != step
+        ):
             self._evaluate()
         if self.last_checkpoint is None or int(self.last_checkpoint.name) != step:
             self._save()

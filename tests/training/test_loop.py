@@ -94,7 +94,10 @@ def test_sigterm_then_resume_continues_exactly(smoke_dir, tmp_path, straight):
     runs = list((tmp_path / "cpu_smoke" / "wandb").glob("offline-run-*"))
     assert runs and all(r.name.endswith(progress["wandb_run_id"]) for r in runs)
 
-    # A fresh start in a run directory that already holds checkpoints is refused (it would mix two runs).
+    # Resuming a finished run does nothing; a fresh start in its directory is refused (it would mix two runs).
+    again = loop.train(smoke_cfg(smoke_dir, tmp_path, "--resume"))
+    assert again.status == "completed" and again.step == STEPS and again.losses == []
+    assert again.checkpoint == second.checkpoint
     with pytest.raises(FileExistsError, match="--resume"):
         loop.train(smoke_cfg(smoke_dir, tmp_path))
 
