@@ -1,11 +1,11 @@
-"""The data side of a training run: where the shards come from, the held-back split, and each rank's loader.
+"""The data side of a training run: where the shards come from, and the held-back / training split.
 
 Three questions, answered once per run and the same way on every rank:
 
 1. **Which shards?** A pretokenized dataset (``data.shard_dir`` holding one shard set per embodiment), or the
-   bundled smoke data (``data.build_smoke_data``): :func:`omnisat_train.smoke.build_smoke_shards` builds it with its
-   own OmniSAT tokenizer, and a run with *another* action tokenizer (FAST, BEAST, binning, another OmniSAT fit)
-   gets its own shards from the same episodes, text tokenizer and VQ model, under
+   bundled smoke data (``data.build_smoke_data``): :func:`omnisat_train.smoke.build_smoke_shards` builds it with
+   its own OmniSAT tokenizer, and a run with *another* action tokenizer (FAST, BEAST, binning, another OmniSAT
+   fit) gets its own shards from the same episodes, text tokenizer and VQ model, under
    ``<shard_dir>/tokenized/<content_hash>/`` (built once, reused after). Action ids never meet a model trained
    with another tokenizer: the loader checks every shard set's content hash.
 2. **Which episodes are held back?** Per embodiment, the ``eval.holdout_episodes`` episodes whose
@@ -21,7 +21,7 @@ import hashlib
 import json
 import logging
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -282,7 +282,7 @@ def estimate_steps_per_epoch(
     rows_per_step: int,
     seq_len: int,
 ) -> int:
-    """Optimizer steps for the training split's tokens to pass once: ``ceil(tokens / (rows_per_step · seq_len))``.
+    """Optimizer steps for the training split's tokens to pass once: ``ceil(tokens / (rows · seq_len))``.
 
     Tokens per episode come from the shard journals (instruction, VQ codes, action ids, frames) plus the sample
     layout's structure tokens (each view's row ends and image specials, each packet's start/end, bos and tag),
@@ -309,8 +309,3 @@ def estimate_steps_per_epoch(
                     total += e["instruction_tokens"] + e["vq_tokens"] + e["action_tokens"] + structure
                 i += 1
     return max(1, math.ceil(total / (rows_per_step * seq_len)))
-
-
-def realized_counts(metrics: Mapping[str, float], embodiments: Sequence[str]) -> list[float]:
-    """``data/samples/<emb>`` of a loader's :meth:`~omnisat_train.mixing.MixtureLoader.metrics`, in order."""
-    return [float(metrics.get(f"data/samples/{e}", 0.0)) for e in embodiments]

@@ -2,8 +2,9 @@
 
 Two measurements over the same episodes (never trained on, see :mod:`.data`):
 
-- **Teacher forced**: the episodes' samples packed like training rows, through :func:`~omnisat_train.loss.vla_loss`
-  without gradients: per-type loss and action-token accuracy (argmax of the next token at every action target).
+- **Teacher forced**: the episodes' samples packed like training rows, through
+  :func:`~omnisat_train.loss.vla_loss` without gradients: per-type loss and action-token accuracy (argmax of the
+  next token at every action target).
 - **Decoded actions**: for every keyframe, the prompt the model sees at inference (prefix, the window's earlier
   frames with their true packets, the current views, ``<|action start|>``) -> one generated packet (constrained
   to action ids, :func:`~omnisat_train.generation.predict_actions`) -> the action tokenizer's relaxed decode ->
@@ -86,7 +87,8 @@ def teacher_forced_metrics(
     world: int = 1,
     autocast: Callable[[], Any] | None = None,
 ) -> dict[str, float]:
-    """``eval/loss/total``, ``eval/loss/{act,vis}/<emb>``, ``eval/acc/<emb>`` over the episodes' packed samples."""
+    """``eval/loss/total``, ``eval/loss/{act,vis}/<emb>``, ``eval/acc/<emb>`` over the episodes' packed
+    samples."""
     embodiments = builder.vocab.embodiments
     samples = [s for ep in episodes for s in builder.build(ep)]
     if not samples:

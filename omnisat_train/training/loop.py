@@ -67,7 +67,8 @@ def build_model(cfg: ModelConfig, text_tokenizer: Any) -> torch.nn.Module:
     else:
         if cfg.vocab_size < len(text_tokenizer):
             raise ValueError(
-                f"model.vocab_size={cfg.vocab_size} is smaller than the text tokenizer ({len(text_tokenizer)} tokens)"
+                f"model.vocab_size={cfg.vocab_size} is smaller than the text tokenizer "
+                f"({len(text_tokenizer)} tokens)"
             )
         config = Emu3TextConfig(
             **cfg.text_config_kwargs(), pad_token_id=text_tokenizer.pad_token_id,
@@ -194,10 +195,15 @@ def train_step(
 
     # One all-reduce for everything the step reports (and for the skip decision, so all ranks agree).
     e = len(embodiments)
+    sizes = [
+        sum(b.num_tokens for b in micro_batches),  # tokens
+        sum(len(row) for b in micro_batches for row in b.seq_lens),  # samples
+        sum(len(b.seq_lens) for b in micro_batches),  # rows
+        flops,
+    ]
     local = torch.cat([
         share.view(1), stats.ce_sum.flatten(), stats.count.flatten().double(), stats.act_correct.double(),
-        torch.tensor([sum(b.num_tokens for b in micro_batches), sum(len(r) for b in micro_batches for r in b.seq_lens),
-                      sum(len(b.seq_lens) for b in micro_batches), flops], dtype=torch.float64),
+        torch.tensor(sizes, dtype=torch.float64),
     ])  # fmt: skip
     total = (
         accelerator.reduce(local.to(accelerator.device), reduction="sum").cpu()
@@ -343,9 +349,9 @@ class TrainingRun:
         # -- data: shards (built on the main process first, reused by the others), tokenizers, held-back split --
         with acc.main_process_first():
             d = self.data = rundata.prepare_data(
-                shard_dir=cfg.data.shard_dir, mixture=cfg.data.mixture, build_smoke_data=cfg.data.build_smoke_data,
-                action_tokenizer=action_tokenizer, action_tokenizer_path=cfg.action_tokenizer.path,
-                text_tokenizer_path=cfg.model.path,
+                shard_dir=cfg.data.shard_dir, mixture=cfg.data.mixture,
+                build_smoke_data=cfg.data.build_smoke_data, action_tokenizer=action_tokenizer,
+                action_tokenizer_path=cfg.action_tokenizer.path, text_tokenizer_path=cfg.model.path,
             )  # fmt: skip
         self.action_tokenizer = d.action_tokenizer
         full = [SourceIndex(s, d.data_root) for s in d.mixture.sources]
@@ -428,8 +434,8 @@ class TrainingRun:
         existing = list_checkpoints(self.run_dir)
         if existing:
             raise FileExistsError(
-                f"{self.run_dir} already holds a run (checkpoint {existing[-1].name}); pass --resume to continue it, "
-                "--run_name NAME to start another one, or delete the folder"
+                f"{self.run_dir} already holds a run (checkpoint {existing[-1].name}); pass --resume to continue "
+                "it, --run_name NAME to start another one, or delete the folder"
             )
         return None
 
@@ -588,7 +594,8 @@ class TrainingRun:
         return metrics
 
     def _data_metrics(self) -> dict[str, float]:
-        """Realized mixture over all ranks so far: ``data/ratio/<emb>`` (share of samples), ``data/tokens/<emb>``."""
+        """Realized mixture over all ranks so far: ``data/ratio/<emb>`` (share of samples) and
+        ``data/tokens/<emb>``."""
         loader = self.loader
         local = torch.tensor(
             [loader.samples.get(e, 0) for e in self.embodiments]
@@ -640,9 +647,10 @@ class TrainingRun:
 
         cfg = self.cfg
         return MetricsLogger(
-            self.run_dir, project=cfg.logging.project, entity=cfg.logging.entity, run_name=cfg.run_name or cfg.name,
-            mode=cfg.logging.wandb_mode, config=config_to_dict(cfg), run_id=self.progress.wandb_run_id,
-            resume_step=self.progress.step if self.checkpoint_to_resume is not None else None, enabled=self.main,
+            self.run_dir, project=cfg.logging.project, entity=cfg.logging.entity,
+            run_name=cfg.run_name or cfg.name, mode=cfg.logging.wandb_mode, config=config_to_dict(cfg),
+            run_id=self.progress.wandb_run_id, enabled=self.main,
+            resume_step=self.progress.step if self.checkpoint_to_resume is not None else None,
         )  # fmt: skip
 
     # ---- eval ----------------------------------------------------------------------------------------------
@@ -706,7 +714,8 @@ class TrainingRun:
         stored = read_manifest(checkpoint).get("action_tokenizer_content_hash")
         if stored != self.vocab.content_hash:
             raise ValueError(
-                f"{checkpoint} was trained with action tokenizer {stored}, this run uses {self.vocab.content_hash}"
+                f"{checkpoint} was trained with action tokenizer {stored}, this run uses "
+                f"{self.vocab.content_hash}"
             )
         self.progress = load_training_state(
             checkpoint, accelerator=self.accelerator, model=self.model, optimizer=self.optimizer,
@@ -750,8 +759,8 @@ class TrainingRun:
         ]
         if "loss_start" in s:
             lines.append(
-                f"{name} loss: {s['loss_start']:.4f} at step {int(s['first_step'])} -> {s['loss_end']:.4f} at step "
-                f"{result.step} (mean of the first / last 5 steps: {s['loss_start_mean5']:.4f} -> "
+                f"{name} loss: {s['loss_start']:.4f} at step {int(s['first_step'])} -> {s['loss_end']:.4f} "
+                f"at step {result.step} (mean of the first / last 5 steps: {s['loss_start_mean5']:.4f} -> "
                 f"{s['loss_end_mean5']:.4f})"
             )
         lines.append(

@@ -4,8 +4,8 @@
   the micro-batch (the step-global loss normalization makes the split over ranks and micro-batches invisible);
 - DeepSpeed ZeRO-2 and ZeRO-3 with bf16: the recipe's ``train`` runs 2 steps, evaluates and checkpoints.
 
-Every worker asserts the world size it really got: ``accelerate launch --cpu --num_processes 2`` silently starts one
-process, so a test that did not check could pass on a single process. This file is also the worker script
+Every worker asserts the world size it really got: ``accelerate launch --cpu --num_processes 2`` silently starts
+one process, so a test that did not check could pass on a single process. This file is also the worker script
 (``python -m torch.distributed.run ... tests/training/test_distributed.py MODE OUT SMOKE``).
 """
 
@@ -161,8 +161,9 @@ def test_two_rank_ddp_equals_one_rank_with_twice_the_micro_batch(smoke_dir, tmp_
 
     # The same 8 rows on one process: two micro-batches of 4 (rank 0's and rank 1's halves side by side).
     try:
-        run = TrainingRun(parse_cli(cfg_args(str(smoke_dir), str(tmp_path / "one"), "--train.micro_batch_size", "4",
-                                             "--train.global_batch_size", "8")))  # fmt: skip
+        args = cfg_args(str(smoke_dir), str(tmp_path / "one"), "--train.micro_batch_size", "4",
+                        "--train.global_batch_size", "8")  # fmt: skip
+        run = TrainingRun(parse_cli(args))
         assert run.launch["num_processes"] == 1 and run.accelerator.gradient_accumulation_steps == 2
         rows = fixed_rows(run)
         # Ground truth: the loss of all 8 rows as one batch, plain backward, no accelerate, no division.

@@ -114,9 +114,10 @@ def test_checkpoint_tree_loads_for_inference(straight):
     assert sorted(p.name for p in ckpt.parent.iterdir()) == ["000002", "000004", "last"]  # keep_last=2
     files = {p.relative_to(ckpt).as_posix() for p in ckpt.rglob("*") if p.is_file()}
     assert {
-        "pretrained_model/config.json", "pretrained_model/model.safetensors", "pretrained_model/train_config.json",
-        "pretrained_model/omnisat_checkpoint.json", "pretrained_model/action_vocab.json",
-        "pretrained_model/action_tokenizer/tokenizer_config.json", "pretrained_model/text_tokenizer/tokenizer.json",
+        "pretrained_model/config.json", "pretrained_model/model.safetensors",
+        "pretrained_model/train_config.json", "pretrained_model/omnisat_checkpoint.json",
+        "pretrained_model/action_vocab.json", "pretrained_model/action_tokenizer/tokenizer_config.json",
+        "pretrained_model/text_tokenizer/tokenizer.json",
         "pretrained_model/norm_stats/robot.json", "pretrained_model/norm_stats/human.json",
         "training_state/progress.json", "training_state/scheduler_state.json",
         "training_state/optimizer_state.safetensors", "training_state/optimizer_param_groups.json",
@@ -331,7 +332,8 @@ def test_full_emu3_checkpoint_loads_its_text_decoder(tmp_path, layout):
     )  # fmt: skip
     vq = Emu3VQVAEConfig(
         codebook_size=64, embed_dim=4, latent_channels=4, base_channels=32, channel_multiplier=[1, 1],
-        num_res_blocks=1, attn_resolutions=[], temporal_downsample_factor=2, hidden_size=32, num_attention_heads=1,
+        num_res_blocks=1, attn_resolutions=[], temporal_downsample_factor=2, hidden_size=32,
+        num_attention_heads=1,
     )  # fmt: skip
     vocabulary_map = {
         "<image>": 3,
