@@ -75,10 +75,10 @@ def _worker(mode: str, out: str, smoke: str) -> None:
     rank = int(os.environ["RANK"])
     report: dict = {}
     if mode == "ddp":
-        cfg = parse_cli(
-            cfg_args(smoke, out, "--train.micro_batch_size", "2", "--train.global_batch_size", "8")
-        )
-        run = TrainingRun(cfg)
+        cfg = parse_cli(cfg_args(smoke, out, "--train.micro_batch_size", "2", "--train.global_batch_size", "8",
+                                 "--distributed.expected_world_size", "2"))  # fmt: skip
+        run = TrainingRun(cfg)  # raises unless accelerate really runs 2 processes
+        assert torch.distributed.get_world_size() == 2 and run.accelerator.num_processes == 2
         report["launch"] = run.launch
         rows = fixed_rows(run)
         mine = rows[4 * rank : 4 * rank + 4]  # rank r: rows 4r..4r+3 as two micro-batches of 2
@@ -98,7 +98,8 @@ def _worker(mode: str, out: str, smoke: str) -> None:
             "--train.global_batch_size", "4", "--eval.every_steps", "2", "--checkpoint.every_steps", "2",
             "--distributed.expected_world_size", "2",
         ))  # fmt: skip
-        result = train(cfg)
+        result = train(cfg)  # distributed.expected_world_size=2: raises unless 2 processes run
+        assert torch.distributed.get_world_size() == 2
         report.update(status=result.status, losses=result.losses, checkpoint=str(result.checkpoint),
                       eval=result.eval)  # fmt: skip
         report["launch"] = {
