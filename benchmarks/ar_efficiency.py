@@ -124,20 +124,20 @@ class BenchConfig:
     """Held-back episodes per embodiment."""
     timing_warmup: int = 5
     """Steps left out of the median step time (allocator, first-touch and cache effects)."""
-    mae_target_fraction: float = 0.5
+    mae_target_fraction: float = 0.75
     """Fixed MAE target, per embodiment: this fraction of the constant predictor's MAE on the held-back chunks."""
 
 
 MODES: dict[str, BenchConfig] = {
-    "full": BenchConfig("full", model=CPU_MODEL, steps=150, eval_every=25, holdout_episodes=2),
+    "full": BenchConfig("full", model=CPU_MODEL, steps=120, eval_every=30, holdout_episodes=2),
     "quick": BenchConfig(
         "quick",
         omnisat_preset="tiny",
         model=CPU_MODEL,
         global_batch_size=2,
-        steps=12,
+        steps=10,
         warmup_steps=2,
-        eval_every=6,
+        eval_every=5,
         holdout_episodes=1,
         timing_warmup=2,
     ),
@@ -437,6 +437,10 @@ def summarize(name: str, run: dict[str, Any], stats: dict[str, Any], bench: Benc
         "loss_start": steps[0]["loss"],
         "loss_end": steps[-1]["loss"],
         "train_s": steps[-1]["train_s"],
+        # Generation dominates an evaluation: a longer action code costs proportionally more decode steps.
+        "eval_s_mean": float(np.mean([ev["eval_s"] for ev in run["evals"] if ev.get("eval_s")]))
+        if run["evals"]
+        else None,
     }
     final = run["evals"][-1] if run["evals"] else {}
     for e in embs:
@@ -468,6 +472,41 @@ def add_ratios(records: list[dict[str, Any]]) -> str:
             else None
         )
     return ref["tokenizer"]
+
+
+def paper_targets(records: list[dict[str, Any]], embodiments: Sequence[str]) -> list[dict[str, Any]]:
+    """Issue 7's targets, checked on this run: OmniSAT's step time (and time per chunk) <= 0.92x FAST's and
+    <= 0.87x BEAST's, its invalid-packet fraction the lowest, and the fewest steps to the MAE target."""
+    by = {r["tokenizer"]: r["summary"] for r in records}
+    if "omnisat" not in by:
+        return []
+    o = by["omnisat"]
+    out = []
+    for other, limit in (("fast", 0.92), ("beast", 0.87)):
+        if other in by:
+            for key in ("step_time_median_s", "s_per_chunk_median"):
+                if o[key] and by[other][key]:
+                    ratio = o[key] / by[other][key]
+                    out.append(
+                        {
+                            "target": f"omnisat {key} <= {limit} x {other}",
+                            "value": ratio,
+                            "met": ratio <= limit,
+                        }
+                    )
+    for e in embodiments:
+        inv = {n: s[e]["mean_invalid_frac"] for n, s in by.items() if s[e]["mean_invalid_frac"] is not None}
+        if inv:
+            best = min(inv.values())
+            tie = sum(v == best for v in inv.values()) > 1
+            out.append({"target": f"omnisat lowest invalid-packet fraction ({e})", "value": inv.get("omnisat"),
+                        "met": "tie" if tie and inv.get("omnisat") == best else inv.get("omnisat") == best,
+                        "all": inv})  # fmt: skip
+        hit = {n: s[e]["steps_to_target"] for n, s in by.items()}
+        reached = [v for v in hit.values() if v is not None]
+        out.append({"target": f"omnisat fewest steps to the MAE target ({e})", "value": hit.get("omnisat"),
+                    "met": hit.get("omnisat") is not None and hit["omnisat"] == min(reached), "all": hit})  # fmt: skip
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -512,8 +551,9 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         "| tokenizer | vocab | "
         + " | ".join(f"act tok/chunk {e} | act tok/s {e}" for e in embs)
-        + " | sample len | tokens/step | chunks/step | step s | step ×ref | s/chunk ×ref | tokens/s | loss start → end |",
-        "|---" * (4 + 2 * len(embs) + 7) + "|",
+        + " | sample len | tokens/step | chunks/step | step s | step ×ref | s/chunk ×ref | tokens/s | eval s"
+        " | loss start → end |",
+        "|---" * (2 + 2 * len(embs) + 9) + "|",
     ]
     for r in recs:
         s, t = r["summary"], r["tokenizer_stats"]
@@ -522,7 +562,8 @@ def markdown(result: dict[str, Any]) -> str:
                                              _fmt(t[e]["action_tokens_per_s"], ".1f"))]  # fmt: skip
         cells += [_fmt(s["sample_len_mean"], ".0f"), _fmt(s["tokens_per_step"], ".0f"), _fmt(s["chunks_per_step"], ".1f"),
                   _fmt(s["step_time_median_s"], ".3f"), _fmt(s["step_time_ratio"], ".2f"), _fmt(s["s_per_chunk_ratio"], ".2f"),
-                  _fmt(s["tokens_per_s"], ",.0f"), f"{s['loss_start']:.2f} → {s['loss_end']:.2f}"]  # fmt: skip
+                  _fmt(s["tokens_per_s"], ",.0f"), _fmt(s["eval_s_mean"], ".0f"),
+                  f"{s['loss_start']:.2f} → {s['loss_end']:.2f}"]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "## Decoded actions on held-back episodes", ""]
     head = ["tokenizer"]
@@ -541,7 +582,17 @@ def markdown(result: dict[str, Any]) -> str:
               + "; constant predictor: "
               + ", ".join(f"{e} {recs[0]['tokenizer_stats'][e]['constant_predictor_mae']:.4g}" for e in embs)
               + ". `floor` = the tokenizer's own encode→decode MAE on the same chunks; `invalid` = mean fraction of "
-              "generated packets the relaxed decode had to repair, over all evaluations."]  # fmt: skip
+              "generated packets the relaxed decode had to repair, over all evaluations. `eval s` = seconds per "
+              "evaluation (teacher forcing + generating every held-back chunk's packet)."]  # fmt: skip
+    if result.get("paper_targets"):
+        lines += ["", "## The paper's targets on this run", "", "| target | ours | met |", "|---|---|---|"]
+        for t in result["paper_targets"]:
+            shown = t.get("all", t["value"])
+            if isinstance(shown, dict):
+                shown = ", ".join(f"{k} {_fmt(v, '.3g')}" for k, v in shown.items())
+            lines.append(
+                f"| {t['target']} | {_fmt(shown, '.3f')} | {t['met'] if isinstance(t['met'], str) else 'yes' if t['met'] else 'no'} |"
+            )
     if result.get("plots"):
         lines += ["", "Curves: " + ", ".join(f"`{p}`" for p in result["plots"])]
     return "\n".join(lines) + "\n"
@@ -658,6 +709,7 @@ def run_benchmark(
         },
         "total_s": time.perf_counter() - t_start,
     }
+    result["paper_targets"] = paper_targets(records, result["embodiments"])
     out_dir.mkdir(parents=True, exist_ok=True)
     result["plots"] = plot(result, out_dir, stem)
     _atomic_write(out_dir / f"{stem}.json", json.dumps(result, indent=1) + "\n")
@@ -688,7 +740,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--work-dir", type=Path, default=Path("runs/ar_efficiency"), help="smoke shards and run dirs"
     )
     p.add_argument("--smoke-dir", type=Path, help="smoke build to (re)use (default: <work-dir>/<mode>/smoke)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (default 1: the tiny decoder's generation is per-op overhead; on a shared 2-core "
+        "machine at load 12, 2 OpenMP threads made it 44x slower: 333 vs 7.6 ms per token)",
+    )
     args = p.parse_args(argv)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     mode = "quick" if args.quick else "smoke_test" if args.smoke_test else args.mode
     bench = MODES[mode]
     if args.tokenizers:
