@@ -39,6 +39,12 @@ _EXPORTS = {
     "SequencePacker": "omnisat_train.packing",
     "vla_loss": "omnisat_train.loss",
     "predict_actions": "omnisat_train.generation",
+    # training
+    "train": "omnisat_train.training.loop",
+    "TrainingRun": "omnisat_train.training.loop",
+    "RecipeConfig": "omnisat_train.training.config",
+    "get_config": "omnisat_train.training.config",
+    "parse_cli": "omnisat_train.training.config",
     # data
     "TokenizedEpisode": "omnisat_train.records",
     "load_mixture": "omnisat_train.mixing",
