@@ -504,8 +504,13 @@ def paper_targets(records: list[dict[str, Any]], embodiments: Sequence[str]) -> 
                         "all": inv})  # fmt: skip
         hit = {n: s[e]["steps_to_target"] for n, s in by.items()}
         reached = [v for v in hit.values() if v is not None]
+        met = (
+            (hit.get("omnisat") is not None and hit["omnisat"] == min(reached))
+            if reached
+            else "none reached it"
+        )
         out.append({"target": f"omnisat fewest steps to the MAE target ({e})", "value": hit.get("omnisat"),
-                    "met": hit.get("omnisat") is not None and hit["omnisat"] == min(reached), "all": hit})  # fmt: skip
+                    "met": met, "all": hit})  # fmt: skip
     return out
 
 
