@@ -129,7 +129,7 @@ class BenchConfig:
 
 
 MODES: dict[str, BenchConfig] = {
-    "full": BenchConfig("full", model=CPU_MODEL, steps=120, eval_every=30, holdout_episodes=2),
+    "full": BenchConfig("full", model=CPU_MODEL, steps=240, eval_every=30, holdout_episodes=2),
     "quick": BenchConfig(
         "quick",
         omnisat_preset="tiny",
@@ -753,10 +753,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         "machine at load 12, 2 OpenMP threads made it 44x slower: 333 vs 7.6 ms per token)",
     )
     args = p.parse_args(argv)
-    if args.threads:
-        import torch
+    import torch
 
+    threads = torch.get_num_threads()
+    if args.threads:
         torch.set_num_threads(args.threads)
+    try:
+        return _run(args, p)
+    finally:
+        torch.set_num_threads(threads)  # a caller's process (a test) keeps its own setting
+
+
+def _run(args: argparse.Namespace, p: argparse.ArgumentParser) -> int:
     mode = "quick" if args.quick else "smoke_test" if args.smoke_test else args.mode
     bench = MODES[mode]
     if args.tokenizers:
