@@ -129,7 +129,16 @@ class BenchConfig:
 
 
 MODES: dict[str, BenchConfig] = {
-    "full": BenchConfig("full", model=CPU_MODEL, steps=240, eval_every=30, holdout_episodes=2),
+    # OmniSAT's default fit budget (1000 steps of 8192 windows) is sized for DROID-scale data; on these few hundred
+    # training windows 50 steps are already ~2000 passes (and the default budget alone would take ~1.5 h here).
+    "full": BenchConfig(
+        "full",
+        model=CPU_MODEL,
+        steps=240,
+        eval_every=30,
+        holdout_episodes=2,
+        omnisat_overrides=(("steps", 50),),
+    ),
     "quick": BenchConfig(
         "quick",
         omnisat_preset="tiny",
@@ -152,6 +161,7 @@ MODES: dict[str, BenchConfig] = {
         lr=3e-4,
         mixed_precision="bf16",
         eval_every=100,
+        omnisat_overrides=(("device", "cuda"),),
         holdout_episodes=2,
         timing_warmup=20,
     ),
@@ -703,6 +713,7 @@ def run_benchmark(
         "train_episodes": {e: [ep.episode_id for ep in data.train_episodes(e)] for e in data.specs},
         "reference": reference,
         "records": records,
+        "code": _git_state(),
         "machine": {
             "device": "cuda:" + torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
             "cpus": os.cpu_count(),
@@ -720,6 +731,20 @@ def run_benchmark(
     _atomic_write(out_dir / f"{stem}.json", json.dumps(result, indent=1) + "\n")
     _atomic_write(out_dir / f"{stem}.md", markdown(result))
     return result
+
+
+def _git_state() -> dict[str, Any]:
+    """The commit measured, and which tracked files differed from it (other engineers' work in progress)."""
+    import subprocess
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(["git", *args], capture_output=True, text=True, check=True).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            return ""
+
+    dirty = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines()]
+    return {"commit": git("rev-parse", "HEAD"), "modified": dirty}
 
 
 def _vocab_rows(run: dict[str, Any]) -> int:
@@ -748,16 +773,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--threads",
         type=int,
-        default=1,
-        help="torch CPU threads (default 1: the tiny decoder's generation is per-op overhead; on a shared 2-core "
-        "machine at load 12, 2 OpenMP threads made it 44x slower: 333 vs 7.6 ms per token)",
+        default=None,
+        help="torch CPU threads, 0 = torch's default (default: 1; gpu mode: 0). The tiny decoder's generation is "
+        "per-op overhead: on the shared 2-core machine at load 12, 2 OpenMP threads made it 44x slower (333 vs 7.6 ms "
+        "per token)",
     )
     args = p.parse_args(argv)
     import torch
 
     threads = torch.get_num_threads()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    wanted = args.threads if args.threads is not None else (0 if args.mode == "gpu" else 1)
+    if wanted:
+        torch.set_num_threads(wanted)
     try:
         return _run(args, p)
     finally:
