@@ -4,6 +4,7 @@
     .venv/bin/python -m benchmarks.ar_efficiency                # the full CPU run: ar_efficiency.{json,md,png}
     .venv/bin/python -m benchmarks.ar_efficiency --mode gpu     # the same run with a larger decoder, on a GPU
     .venv/bin/python -m benchmarks.ar_efficiency --smoke-test --out DIR   # 2 tokenizers x 2 steps (the test)
+    .venv/bin/python -m benchmarks.ar_efficiency --render benchmarks/results/ar_efficiency.json  # table + plots again
 
 (Run it as a module from the repo root: run as a script, this folder comes first on the import path and
 ``benchmarks/tokenizers.py`` would shadow the Hugging Face ``tokenizers`` package.)
@@ -614,7 +615,7 @@ def markdown(result: dict[str, Any]) -> str:
 
 
 def plot(result: dict[str, Any], out_dir: Path, stem: str) -> list[str]:
-    """``<stem>_mae_vs_step.png`` and ``<stem>_mae_vs_wall.png``: one panel per embodiment, a line per tokenizer."""
+    """``<stem>_mae_vs_{step,wall}.png`` (a panel per embodiment, a line per tokenizer) and ``<stem>_loss.png``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -648,7 +649,36 @@ def plot(result: dict[str, Any], out_dir: Path, stem: str) -> list[str]:
         fig.savefig(path, dpi=110)
         plt.close(fig)
         paths.append(path.name)
+
+    # Training loss (the loop's step-global L) against steps and training wall time.
+    fig, axes = plt.subplots(1, 2, figsize=(10.4, 4))
+    for ax, (xkey, xlabel) in zip(axes, (("step", "optimizer step"), ("train_s", "training wall time (s)"))):
+        for r in result["records"]:
+            ax.plot(
+                [s[xkey] for s in r["steps"]], [s["loss"] for s in r["steps"]], lw=1, label=r["tokenizer"]
+            )
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("training loss")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"AR efficiency ({result['mode']}): training loss")
+    fig.tight_layout()
+    path = out_dir / f"{stem}_loss.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    paths.append(path.name)
     return paths
+
+
+def render(json_path: Path) -> dict[str, Any]:
+    """Rewrite the table, the target checks and the plots of a results JSON (no training)."""
+    result = json.loads(json_path.read_text())
+    stem, out_dir = json_path.stem, json_path.parent
+    result["paper_targets"] = paper_targets(result["records"], result["embodiments"])
+    result["plots"] = plot(result, out_dir, stem)
+    _atomic_write(json_path, json.dumps(result, indent=1) + "\n")
+    _atomic_write(out_dir / f"{stem}.md", markdown(result))
+    return result
 
 
 def _atomic_write(path: Path, text: str) -> None:
@@ -769,6 +799,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--work-dir", type=Path, default=Path("runs/ar_efficiency"), help="smoke shards and run dirs"
     )
+    p.add_argument("--render", type=Path, help="rewrite the .md and .png of this results JSON, then exit")
     p.add_argument("--smoke-dir", type=Path, help="smoke build to (re)use (default: <work-dir>/<mode>/smoke)")
     p.add_argument(
         "--threads",
@@ -792,6 +823,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace, p: argparse.ArgumentParser) -> int:
+    if args.render:
+        result = render(args.render)
+        print(markdown(result))
+        return 0
     mode = "quick" if args.quick else "smoke_test" if args.smoke_test else args.mode
     bench = MODES[mode]
     if args.tokenizers:
