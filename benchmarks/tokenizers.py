@@ -209,7 +209,8 @@ def _pad(tok: Any, x_coded: np.ndarray) -> np.ndarray:
 
 
 def baseline_grid(quick: bool, T: int) -> list[tuple[str, type, Any]]:
-    fast_scales = [5, 10, 20] if quick else [5, 10, 20, 50, 100]
+    # Scales 2 and 3 reach the coarse errors (3e-2 and above) where spline+VQ tokenizers compete.
+    fast_scales = [5, 10, 20] if quick else [2, 3, 5, 10, 20, 50, 100]
     vocabs = [2048] if quick else [1024, 2048]
     grid: list[tuple[str, type, Any]] = []
     for s in fast_scales:
@@ -223,7 +224,7 @@ def baseline_grid(quick: bool, T: int) -> list[tuple[str, type, Any]]:
         )
     )
     if not quick:
-        for s in (5, 10, 20):
+        for s in (2, 3, 5, 10, 20):
             grid.append(
                 (
                     f"FAST-dofmajor s{s} v2048",
@@ -252,13 +253,13 @@ def omnisat_grid(quick: bool, steps: int, T: int) -> list[tuple[str, Any]]:
             "rotation": GroupConfig(pos, 3),
             "gripper": grip or GroupConfig(64, 0),
         }
-        return OmniSATConfig(num_ctrl=n, num_levels=lv, groups=groups, **{**fast, **kw})
+        return OmniSATConfig(num_ctrl=n, num_levels=lv, groups=groups, **{**fast, "residual_tol": None, **kw})
 
     def grip_t(n: int, lv: int, **kw) -> Any:  # gripper: one degree-0 segment per step (N = T), one level
         return cfg(n, lv, grip=GroupConfig(64, 0, num_ctrl=T, num_levels=1), **kw)
 
     # First the configurations the defaults are picked from (a run cut short still has them), then the sweeps.
-    grid = [("OmniSAT paper", preset("paper", **fast))]
+    grid = [("OmniSAT paper", preset("paper", **fast)), ("OmniSAT default", OmniSATConfig(**fast))]
     grid += [
         (f"OmniSAT N{n} L{lv} grip-N{T} grip-L1", grip_t(n, lv))
         for n, lv in ((8, 4), (12, 4), (12, 8), (12, 2))
@@ -583,9 +584,9 @@ def main() -> None:
     p.add_argument(
         "--only", default=None, help="comma-separated method labels to run (default: all of the grid)"
     )
-    p.add_argument("--horizon-omnisat", default="OmniSAT N8 L4,OmniSAT paper",
+    p.add_argument("--horizon-omnisat", default="OmniSAT default,OmniSAT paper",
                    help="grid labels re-fitted at each horizon of the horizon sweep")  # fmt: skip
-    p.add_argument("--pooled-omnisat", default="OmniSAT N8 L4,OmniSAT N12 L4 mlp,OmniSAT paper",
+    p.add_argument("--pooled-omnisat", default="OmniSAT default,OmniSAT N12 L4 grip-N30 grip-L1 mlp,OmniSAT paper",
                    help="grid labels fitted once over all datasets")  # fmt: skip
     p.add_argument(
         "--omnisat-steps", type=int, default=None, help="OmniSAT fitting steps (default: 10 quick, 200 full)"

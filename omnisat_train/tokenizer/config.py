@@ -32,10 +32,12 @@ def _paper_groups() -> dict[str, GroupConfig]:
 
 
 def _default_groups() -> dict[str, GroupConfig]:
+    """The paper's groups, but a gripper with one segment per step and one level: every switch time is a code
+    (robosuite: gripper MAE 0.015 -> 0.006 at 3 codes fewer per chunk; docs/tokenizer.md)."""
     return {
         "position": GroupConfig(codebook_size=256, degree=3),
         "rotation": GroupConfig(codebook_size=256, degree=3),
-        "gripper": GroupConfig(codebook_size=64, degree=0),
+        "gripper": GroupConfig(codebook_size=64, degree=0, num_ctrl="chunk_len", num_levels=1),
     }
 
 
@@ -44,8 +46,9 @@ class OmniSATConfig:
     """Everything that determines an OmniSAT tokenizer and how it is fitted."""
 
     # --- consistency encoding ---
-    num_ctrl: int = 8
-    """B-spline control points N per DoF (the codeword dimension)."""
+    num_ctrl: int = 12
+    """B-spline control points N per DoF (the codeword dimension). 12 lowers the fit floor below N=8's at the same
+    token count (robosuite 1.4e-2 vs 2.2e-2, MyoDM wrist 1.9e-3 vs 5.0e-3)."""
     ridge: float = 1e-3
     """Ridge λ of the least-squares spline fit."""
     groups: dict[str, GroupConfig] = field(default_factory=_default_groups)
@@ -56,10 +59,11 @@ class OmniSATConfig:
     # --- residual VQ ---
     num_levels: int = 8
     """Residual levels L per group."""
-    residual_tol: float | None = None
+    residual_tol: float | None = 0.04
     """Variable-rate RVQ: a DoF whose residual before a level has RMS <= this (over its N codeword entries,
     normalized units) gets that level's zero code (code 0, pinned to the zero vector), so smooth or idle DoFs end
-    in runs of one symbol that BPE merges; None codes every level."""
+    in runs of one symbol that BPE merges; None codes every level. This is the rate knob: 0.04 ties FAST at MAE
+    ~2e-2 (robosuite, MyoDM wrist); 0.02 / 0.01 cost 1.4x / 1.6x the tokens for 20-40% lower error."""
     encoder: Literal["identity", "mlp"] = "identity"
     """``identity`` quantizes control points directly; ``mlp`` learns a residual MLP encoder/decoder per group
     (the paper's RVQ-VAE)."""
@@ -173,6 +177,7 @@ PRESETS: dict[str, OmniSATConfig] = {
         num_ctrl=8,
         groups=_paper_groups(),
         num_levels=8,
+        residual_tol=None,
         encoder="mlp",
         order="dof_major",
         bpe_vocab_size=2048,
@@ -180,6 +185,7 @@ PRESETS: dict[str, OmniSATConfig] = {
     # Small and fast: tests, CPU smoke runs.
     "tiny": OmniSATConfig(
         groups=_paper_groups(),
+        residual_tol=None,
         num_ctrl=6,
         num_levels=4,
         steps=30,

@@ -53,23 +53,28 @@ def _np(x: torch.Tensor) -> np.ndarray:
 def rvq_encode_np(x: np.ndarray, codebooks: np.ndarray, tol: float | None = None) -> np.ndarray:
     """Greedy residual encode in numpy, block by block through all levels: ``[M, d], [L, K, d] -> [M, L]``.
 
-    ``tol``: a residual whose RMS is <= tol gets code 0 (the zero codeword, see ``ResidualVQ.residual_tol``).
+    ``tol``: a residual whose RMS is <= tol gets code 0 (the zero codeword, see ``ResidualVQ.residual_tol``); such a
+    row keeps its residual, so it is done: later levels skip its search (most rows, at the default tolerance).
     """
-    num_levels = len(codebooks)
+    num_levels, dim = len(codebooks), codebooks.shape[2]
     cbt = np.ascontiguousarray(-2 * codebooks.transpose(0, 2, 1))  # [L, d, K]
     c2 = (codebooks * codebooks).sum(2)  # [L, K]
-    out = np.empty((len(x), num_levels), dtype=np.int64)
+    limit = None if tol is None else tol * tol * dim
+    out = np.zeros((len(x), num_levels), dtype=np.int64)
     for i in range(0, len(x), NEAREST_BLOCK):
         r = np.array(x[i : i + NEAREST_BLOCK], dtype=codebooks.dtype)
+        active = np.arange(len(r))
         for lvl in range(num_levels):
-            d = r @ cbt[lvl]
+            if limit is not None:
+                active = active[np.einsum("ij,ij->i", r[active], r[active]) > limit]
+                if not len(active):
+                    break  # every row of the block is within tol: the remaining codes stay 0
+            d = r[active] @ cbt[lvl]
             d += c2[lvl]
             idx = d.argmin(1)
-            if tol is not None:
-                idx[np.einsum("ij,ij->i", r, r) <= tol * tol * r.shape[1]] = 0
-            out[i : i + NEAREST_BLOCK, lvl] = idx
+            out[i + active, lvl] = idx
             if lvl + 1 < num_levels:
-                r -= codebooks[lvl][idx]
+                r[active] -= codebooks[lvl][idx]
     return out
 
 

@@ -197,6 +197,15 @@ def test_learned_encoder_trains(panda_episodes, panda_chunks):
 def test_config_round_trip():
     cfg = preset("paper")
     assert OmniSATConfig.from_dict(cfg.to_dict()) == cfg
+    assert OmniSATConfig.from_dict(OmniSATConfig().to_dict()) == OmniSATConfig() == preset("default")
+    # The paper preset stays literal whatever the defaults are: N=8, L=8 everywhere, 256/256/64, no tolerance.
+    grip = cfg.group("gripper")
+    assert (cfg.num_ctrl, cfg.num_levels, cfg.residual_tol, cfg.encoder) == (8, 8, None, "mlp")
+    assert (grip.num_ctrl, grip.num_levels, grip.codebook_size, grip.degree) == (8, 8, 64, 0)
+    # The defaults picked from the benchmark (docs/tokenizer.md): gripper one segment per step, one level.
+    d = OmniSATConfig()
+    assert (d.num_ctrl, d.num_levels, d.residual_tol) == (12, 8, 0.04)
+    assert (d.group("gripper").num_ctrl, d.group("gripper").num_levels) == (d.chunk_len, 1)
     with pytest.raises(ValueError, match="unknown fields"):
         OmniSATConfig.from_dict({"bogus": 1})
     with pytest.raises(ValueError, match="unknown OmniSAT preset"):

@@ -126,6 +126,18 @@ def test_blocked_numpy_search_matches_dense_argmin(ctrl_items):
         residual = residual - vq.codebooks[lvl][idx]
     ref = torch.stack(codes, 1).numpy()
     assert (rvq_encode_np(x.numpy(), vq.codebooks.numpy()) == ref).all(1).mean() > 0.99
+    # With a tolerance (rows within it skip the search at later levels): the same rule as the reference loop.
+    cb0 = vq.codebooks.clone()
+    cb0[:, 0] = 0  # code 0 is the zero vector, as in a ResidualVQ with residual_tol
+    tol, codes, residual = 0.3, [], x.clone()
+    for lvl in range(4):
+        idx = torch.cdist(residual.double(), cb0[lvl].double()).argmin(1)
+        idx[residual.pow(2).mean(1) <= tol**2] = 0
+        codes.append(idx)
+        residual = residual - cb0[lvl][idx]
+    ref = torch.stack(codes, 1).numpy()
+    got = rvq_encode_np(x.numpy(), cb0.numpy(), tol)
+    assert (ref == 0).mean() > 0.2 and (got == ref).all(1).mean() > 0.99
 
 
 def test_residual_tolerance_zero_code(ctrl_items):
