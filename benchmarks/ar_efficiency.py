@@ -127,6 +127,9 @@ class BenchConfig:
     """Steps left out of the median step time (allocator, first-touch and cache effects)."""
     mae_target_fraction: float = 0.75
     """Fixed MAE target, per embodiment: this fraction of the constant predictor's MAE on the held-back chunks."""
+    timing_rounds: int = 0
+    """Extra round-robin timing: this many rounds of one optimizer step per tokenizer, rotating the order, so every
+    tokenizer sees the same machine load (0: off). Its first ``timing_warmup`` rounds are left out."""
 
 
 MODES: dict[str, BenchConfig] = {
@@ -150,6 +153,7 @@ MODES: dict[str, BenchConfig] = {
         eval_every=5,
         holdout_episodes=1,
         timing_warmup=2,
+        timing_rounds=8,
     ),
     "gpu": BenchConfig(
         "gpu",
@@ -408,6 +412,88 @@ def run_tokenizer(name: str, tok: Any, cfg: RecipeConfig, bench: BenchConfig) ->
     }
 
 
+def interleaved_timing(
+    tokenizers: dict[str, Any], bench: BenchConfig, work_dir: Path, smoke_dir: Path | None
+) -> dict[str, Any]:
+    """Step times measured round-robin: every tokenizer's run is set up with the loop's own
+    :class:`~omnisat_train.training.loop.TrainingRun` (same recipe, its own shards), then each round drives one
+    :func:`~omnisat_train.training.loop.train_step` per tokenizer, in a rotating order. On a shared machine whose
+    load drifts over a sequential benchmark, this is the like-for-like step-time comparison."""
+    from accelerate.state import AcceleratorState, GradientState
+
+    from omnisat_train.training.loop import TrainingRun, train_step
+
+    runs: dict[str, tuple[Any, Any]] = {}
+    times: dict[str, list[float]] = {n: [] for n in tokenizers}
+    try:
+        for name, tok in tokenizers.items():
+            cfg = recipe(bench, work_dir, run_name=f"{name}_timing", smoke_dir=smoke_dir)
+            if cfg.run_dir.exists():
+                shutil.rmtree(cfg.run_dir)
+            run = TrainingRun(cfg, action_tokenizer=tok)
+            run.model.train()
+            runs[name] = (run, iter(run.loader))
+        names = list(runs)
+        for r in range(bench.timing_rounds):
+            k = r % len(names)
+            for name in names[k:] + names[:k]:
+                run, batches = runs[name]
+                t0 = time.perf_counter()
+                micro = [
+                    next(batches) for _ in range(run.ga)
+                ]  # data loading counts, as in the loop's step time
+                train_step(
+                    run.model, run.optimizer, run.scheduler, run.accelerator, micro, embodiments=run.embodiments,
+                    loss_config=run.loss_config, clip_grad_norm=run.cfg.train.clip_grad_norm,
+                )  # fmt: skip
+                times[name].append(time.perf_counter() - t0)
+    finally:
+        AcceleratorState._reset_state(reset_partial_state=True)
+        GradientState._reset_state()
+    skip = min(bench.timing_warmup, max(0, bench.timing_rounds - 1))
+    return {
+        "rounds": bench.timing_rounds,
+        "warmup_rounds": skip,
+        "load_average_end": _load_average(),
+        "step_s": times,
+        "step_time_median_s": {n: float(np.median(ts[skip:])) for n, ts in times.items() if ts},
+    }
+
+
+def add_interleaved(result: dict[str, Any], timing: dict[str, Any]) -> None:
+    """Interleaved medians into the records (``summary["interleaved_*"]``), as ratios to the reference too."""
+    result["interleaved_timing"] = timing
+    med = timing["step_time_median_s"]
+    ref = result["reference"]
+    for r in result["records"]:
+        s, n = r["summary"], r["tokenizer"]
+        if n in med and ref in med:
+            s["interleaved_step_s"] = med[n]
+            s["interleaved_step_ratio"] = med[n] / med[ref]
+            ref_chunks = next(
+                x["summary"]["chunks_per_step"] for x in result["records"] if x["tokenizer"] == ref
+            )
+            if s["chunks_per_step"] and ref_chunks:
+                s["interleaved_s_per_chunk"] = med[n] / s["chunks_per_step"]
+                s["interleaved_s_per_chunk_ratio"] = s["interleaved_s_per_chunk"] / (med[ref] / ref_chunks)
+
+
+def load_run_tokenizers(result: dict[str, Any]) -> dict[str, Any]:
+    """Each record's action tokenizer, from its run's checkpoint (``pretrained_model/action_tokenizer``)."""
+    from omnisat_train.baselines.multi import PerEmbodimentTokenizer
+    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
+
+    out = {}
+    for r in result["records"]:
+        path = Path(r["checkpoint"]) / "pretrained_model" / "action_tokenizer"
+        cls = OmniSATTokenizer if r["tokenizer"] == "omnisat" else PerEmbodimentTokenizer
+        tok = cls.from_pretrained(path)
+        if tok.content_hash != r["content_hash"]:
+            raise ValueError(f"{path}: content hash {tok.content_hash}, the record says {r['content_hash']}")
+        out[r["tokenizer"]] = tok
+    return out
+
+
 def n_params(cfg: RecipeConfig, vocab_rows: int) -> dict[str, int]:
     """Parameters of the decoder with ``vocab_rows`` embedding/head rows: total and without embeddings/head."""
     m = cfg.model
@@ -495,7 +581,13 @@ def paper_targets(records: list[dict[str, Any]], embodiments: Sequence[str]) -> 
     out = []
     for other, limit in (("fast", 0.92), ("beast", 0.87)):
         if other in by:
-            for key in ("step_time_median_s", "s_per_chunk_median"):
+            keys = [
+                "step_time_median_s",
+                "s_per_chunk_median",
+                "interleaved_step_s",
+                "interleaved_s_per_chunk",
+            ]
+            for key in [k for k in keys if k in o]:
                 if o[key] and by[other][key]:
                     ratio = o[key] / by[other][key]
                     out.append(
@@ -559,7 +651,10 @@ def markdown(result: dict[str, Any]) -> str:
         "x 60 values, no frames.",
         "",
         f"Ratios are to {ref} in the same run. `s/chunk` = step time / action chunks trained per step (the paper's "
-        "time per batch of samples); MAE in original units (m / rad / gripper for robot, ≈ m for human) on the "
+        "time per batch of samples). `step s` is the median of each tokenizer's own run (the runs are sequential, so "
+        "a shared machine's drifting load leaks into it); `interleaved` = medians of "
+        f"{result.get('interleaved_timing', {}).get('rounds', 0)} round-robin rounds of one loop step per "
+        "tokenizer (same load for all: the like-for-like ratio). MAE in original units (m / rad / gripper for robot, ≈ m for human) on the "
         "held-back episodes via generation + relaxed decode; `target` = "
         f"{result['bench']['mae_target_fraction']} x the constant predictor's MAE.",
         "",
@@ -567,9 +662,9 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         "| tokenizer | vocab | "
         + " | ".join(f"act tok/chunk {e} | act tok/s {e}" for e in embs)
-        + " | sample len | tokens/step | chunks/step | step s | step ×ref | s/chunk ×ref | tokens/s | eval s"
-        " | loss start → end |",
-        "|---" * (2 + 2 * len(embs) + 9) + "|",
+        + " | sample len | tokens/step | chunks/step | step s | step ×ref | s/chunk ×ref | interleaved step ×ref"
+        " | interleaved s/chunk ×ref | tokens/s | eval s | loss start → end |",
+        "|---" * (2 + 2 * len(embs) + 11) + "|",
     ]
     for r in recs:
         s, t = r["summary"], r["tokenizer_stats"]
@@ -578,6 +673,7 @@ def markdown(result: dict[str, Any]) -> str:
                                              _fmt(t[e]["action_tokens_per_s"], ".1f"))]  # fmt: skip
         cells += [_fmt(s["sample_len_mean"], ".0f"), _fmt(s["tokens_per_step"], ".0f"), _fmt(s["chunks_per_step"], ".1f"),
                   _fmt(s["step_time_median_s"], ".3f"), _fmt(s["step_time_ratio"], ".2f"), _fmt(s["s_per_chunk_ratio"], ".2f"),
+                  _fmt(s.get("interleaved_step_ratio"), ".2f"), _fmt(s.get("interleaved_s_per_chunk_ratio"), ".2f"),
                   _fmt(s["tokens_per_s"], ",.0f"), _fmt(s["eval_s_mean"], ".0f"),
                   f"{s['loss_start']:.2f} → {s['loss_end']:.2f}"]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
@@ -702,9 +798,11 @@ def run_benchmark(
     smoke_dir = smoke_dir or work_dir / "smoke"
     data = load_data(smoke_dir, bench.holdout_episodes)
     records = []
+    fitted: dict[str, Any] = {}
     for name in bench.tokenizers:
         t0 = time.perf_counter()
         tok, tok_config = fit_tokenizer(name, data, bench)
+        fitted[name] = tok
         fit_s = time.perf_counter() - t0
         stats = tokenizer_stats(tok, data)
         cfg = recipe(bench, work_dir, run_name=name, smoke_dir=smoke_dir)
@@ -755,6 +853,9 @@ def run_benchmark(
         },
         "total_s": time.perf_counter() - t_start,
     }
+    if bench.timing_rounds and len(fitted) > 1:
+        add_interleaved(result, interleaved_timing(fitted, bench, work_dir, smoke_dir))
+    result["total_s"] = time.perf_counter() - t_start
     result["paper_targets"] = paper_targets(records, result["embodiments"])
     out_dir.mkdir(parents=True, exist_ok=True)
     result["plots"] = plot(result, out_dir, stem)
@@ -800,6 +901,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--work-dir", type=Path, default=Path("runs/ar_efficiency"), help="smoke shards and run dirs"
     )
     p.add_argument("--render", type=Path, help="rewrite the .md and .png of this results JSON, then exit")
+    p.add_argument(
+        "--add-timing",
+        type=Path,
+        help="run the round-robin timing for this results JSON's runs, then render it",
+    )
+    p.add_argument("--timing-rounds", type=int, help="round-robin timing rounds (overrides the mode's)")
     p.add_argument("--smoke-dir", type=Path, help="smoke build to (re)use (default: <work-dir>/<mode>/smoke)")
     p.add_argument(
         "--threads",
@@ -827,6 +934,24 @@ def _run(args: argparse.Namespace, p: argparse.ArgumentParser) -> int:
         result = render(args.render)
         print(markdown(result))
         return 0
+    if args.add_timing:
+        result = json.loads(args.add_timing.read_text())
+        b = {
+            k: v for k, v in result["bench"].items() if k in {f.name for f in dataclasses.fields(BenchConfig)}
+        }
+        b["tokenizers"] = tuple(b["tokenizers"])
+        b["omnisat_overrides"] = tuple(tuple(x) for x in b["omnisat_overrides"])
+        if args.timing_rounds is not None:
+            b["timing_rounds"] = args.timing_rounds
+        bench = BenchConfig(model=ModelConfig(**result["model"]), **b)
+        work_dir = Path(result["recipe"]["output_dir"]).parent
+        timing = interleaved_timing(
+            load_run_tokenizers(result), bench, work_dir, Path(result["recipe"]["data"]["shard_dir"])
+        )
+        add_interleaved(result, timing)
+        _atomic_write(args.add_timing, json.dumps(result, indent=1) + "\n")
+        print(markdown(render(args.add_timing)))
+        return 0
     mode = "quick" if args.quick else "smoke_test" if args.smoke_test else args.mode
     bench = MODES[mode]
     if args.tokenizers:
@@ -837,6 +962,8 @@ def _run(args: argparse.Namespace, p: argparse.ArgumentParser) -> int:
         bench = dataclasses.replace(bench, tokenizers=names)
     if args.steps:
         bench = dataclasses.replace(bench, steps=args.steps, eval_every=min(bench.eval_every, args.steps))
+    if args.timing_rounds is not None:
+        bench = dataclasses.replace(bench, timing_rounds=args.timing_rounds)
     stem = "ar_efficiency" if mode == "full" else f"ar_efficiency_{mode}"
     work_dir = args.work_dir / mode
     result = run_benchmark(bench, out_dir=args.out, work_dir=work_dir, stem=stem, smoke_dir=args.smoke_dir)
