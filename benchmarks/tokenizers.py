@@ -182,15 +182,18 @@ def measure(
         rec["codebook_usage"] = tok.codebook_usage(test, emb)
     if "fit_mae_norm" in rec:
         rec["quant_mae_norm"] = rec["mae_norm"] - rec["fit_mae_norm"]
-    # Throughput at batch 4096 (test chunks tiled), encode includes BPE.
+    # Throughput at batch 4096 (test chunks tiled), encode includes BPE; best of 3 (the machine is shared).
     batch = np.resize(test, (THROUGHPUT_BATCH, *test.shape[1:]))
-    t0 = time.perf_counter()
-    bids = tok.encode(batch, embodiment=emb) if omnisat else tok.encode(batch, clip=True)
-    t1 = time.perf_counter()
-    tok.decode(bids, T, embodiment=emb)
-    t2 = time.perf_counter()
-    rec["encode_chunks_per_s"] = THROUGHPUT_BATCH / (t1 - t0)
-    rec["decode_chunks_per_s"] = THROUGHPUT_BATCH / (t2 - t1)
+    enc_s, dec_s = [], []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        bids = tok.encode(batch, embodiment=emb) if omnisat else tok.encode(batch, clip=True)
+        t1 = time.perf_counter()
+        tok.decode(bids, T, embodiment=emb)
+        enc_s.append(t1 - t0)
+        dec_s.append(time.perf_counter() - t1)
+    rec["encode_chunks_per_s"] = THROUGHPUT_BATCH / min(enc_s)
+    rec["decode_chunks_per_s"] = THROUGHPUT_BATCH / min(dec_s)
     if PARTIAL is not None:  # one JSON line per record as it is made: a long run that dies keeps its results
         with PARTIAL.open("a") as f:
             f.write(json.dumps(rec) + "\n")
@@ -245,7 +248,7 @@ def omnisat_grid(quick: bool, steps: int, T: int) -> list[tuple[str, Any]]:
 
     fast = _omnisat_fit_settings(steps)
     if quick:
-        return [("OmniSAT N8 L4", OmniSATConfig(num_ctrl=8, num_levels=4, **fast))]
+        return [("OmniSAT default", OmniSATConfig(**fast)), ("OmniSAT paper", preset("paper", **fast))]
 
     def cfg(n: int = 8, lv: int = 4, pos: int = 256, grip: GroupConfig | None = None, **kw) -> Any:
         groups = {
@@ -449,6 +452,11 @@ def family(method: str) -> str:
     return head
 
 
+def _on_front(r: dict) -> bool:
+    """Records that belong in the fronts and plots (not the short fits of the throughput run)."""
+    return "(throughput run)" not in r["method"]
+
+
 def front(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
     """Pareto front of (values/token, MAE): keep a point if no other has both more values/token and lower MAE."""
     pts = sorted(points, key=lambda p: (p[1], -p[0]))  # by MAE ascending
@@ -475,7 +483,7 @@ def at_mae(points: list[tuple[float, float]], target: float) -> str:
 
 
 def matched_table(records: list[dict], ds: str) -> list[str]:
-    rows = [r for r in records if r["dataset"] == ds and r["horizon"] == DATASETS[ds]["T"]]
+    rows = [r for r in records if r["dataset"] == ds and r["horizon"] == DATASETS[ds]["T"] and _on_front(r)]
     fams = list(dict.fromkeys(family(r["method"]) for r in rows))
     lines = ["| family: values/token at test MAE = | " + " | ".join(f"{t:g}" for t in MAE_TARGETS)
              + " | lowest MAE (its values/token) |", "|---|" + "---|" * (len(MAE_TARGETS) + 1)]  # fmt: skip
@@ -496,7 +504,7 @@ def pareto_plot(records: list[dict], ds: str, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [r for r in records if r["dataset"] == ds and r["horizon"] == DATASETS[ds]["T"]]
+    rows = [r for r in records if r["dataset"] == ds and r["horizon"] == DATASETS[ds]["T"] and _on_front(r)]
     fig, ax = plt.subplots(figsize=(9, 6))
     colors = {"FAST": "tab:blue", "FAST-refsplit": "tab:cyan", "FAST-dofmajor": "tab:purple", "BEAST": "tab:orange",
               "Binning": "tab:gray", "OmniSAT": "tab:green"}  # fmt: skip
@@ -580,7 +588,8 @@ def main() -> None:
     p.add_argument("--methods", default="fast,beast,binning,omnisat", help="comma-separated method families")
     p.add_argument("--sweeps", default="grid,pooled,horizon,speed",
                    help="full-run parts: grid (every method per dataset), pooled (one OmniSAT over all datasets), "
-                   "horizon (T = 10/20/50 for OmniSAT and FAST), speed (fit on 1M chunks)")  # fmt: skip
+                   "horizon (T = 10/20/50 for OmniSAT and FAST), speed (fit on 1M chunks), throughput (encode/decode "
+                   "rates of FAST and OmniSAT back to back; not in the default list: run it alone)")  # fmt: skip
     p.add_argument(
         "--only", default=None, help="comma-separated method labels to run (default: all of the grid)"
     )
@@ -615,7 +624,8 @@ def main() -> None:
     tag = "_quick" if args.quick else ""
     t_start = time.perf_counter()
     global PARTIAL
-    PARTIAL = args.out / f"tokenizers{tag}.partial.jsonl"
+    PARTIAL = args.out / f"tokenizers{tag}.partial.jsonl"  # this run's records as made; removed once written
+    PARTIAL.unlink(missing_ok=True)
 
     records: list[dict] = []
     if args.merge:
@@ -674,8 +684,36 @@ def main() -> None:
         )
         records.append(fit_speed(datas["robosuite"]))
 
+    if not args.quick and "throughput" in sweeps and "robosuite" in datas:
+        records += throughput_run(datas["robosuite"])
+
     write_outputs(records, args, tag)
+    PARTIAL.unlink(missing_ok=True)
     print(f"wrote {args.out}/tokenizers{tag}.* in {time.perf_counter() - t_start:.0f} s")
+
+
+def throughput_run(data: dict) -> list[dict]:
+    """Encode/decode rates of FAST and OmniSAT back to back in one process (run it alone: ``--sweeps throughput``).
+
+    OmniSAT is fitted briefly (50 steps): the rates depend on the configuration and on the token counts, which
+    the short fit gets close to (the records carry their own tokens and MAE)."""
+    from omnisat_train.tokenizer.config import OmniSATConfig, preset
+
+    out = []
+    for label, cls, cfg in baseline_grid(False, data["T"]):
+        if label in ("FAST s10 v2048", "FAST-dofmajor s10 v2048"):
+            tok = cls.fit(data["train_chunks"], data["layout"], cfg, embodiment=data["name"])
+            out.append(measure(data, f"{label} (throughput run)", cfg, tok, 0.0))
+    fast = _omnisat_fit_settings(50)
+    for label, cfg in [("OmniSAT default", OmniSATConfig(**fast)), ("OmniSAT paper", preset("paper", **fast)),
+                       (f"OmniSAT N8 L4 grip-N{data['T']} grip-L1", OmniSATConfig(num_ctrl=8, num_levels=4, residual_tol=None, **fast))]:  # fmt: skip
+        tok, fit_s = fit_omnisat(data, cfg)
+        out.append(_omnisat_record(data, f"{label} (throughput run)", cfg, tok, fit_s))
+    for r in out:
+        print(
+            f"  {r['method']}: encode {r['encode_chunks_per_s']:.0f}/s, decode {r['decode_chunks_per_s']:.0f}/s"
+        )
+    return out
 
 
 def fit_speed(data: dict) -> dict:

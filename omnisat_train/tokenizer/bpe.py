@@ -111,6 +111,11 @@ class CodeBPE:
 
     def decode(self, ids: Sequence[Sequence[int]]) -> tuple[list[np.ndarray], np.ndarray]:
         """Ids per row -> (symbol arrays per row, per-row count of out-of-range ids that were dropped)."""
+        symbols, per_row, n_bad = self.decode_flat(ids)
+        return np.split(symbols, np.cumsum(per_row)[:-1]), n_bad
+
+    def decode_flat(self, ids: Sequence[Sequence[int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ids per row -> (all rows' symbols concatenated, symbols per row, out-of-range ids dropped per row)."""
         counts = np.fromiter(map(len, ids), dtype=np.int64, count=len(ids))
         flat = np.fromiter(chain.from_iterable(ids), dtype=np.int64, count=int(counts.sum()))
         bad = (flat < 0) | (flat >= self.vocab_size)
@@ -120,4 +125,4 @@ class CodeBPE:
         sym_len = self.token_lengths[flat]
         symbols = self.token_table[flat][np.arange(self.max_token_length)[None] < sym_len[:, None]]
         per_row = np.bincount(row_of, weights=sym_len, minlength=len(ids)).astype(np.int64)
-        return np.split(symbols, np.cumsum(per_row)[:-1]), n_bad
+        return symbols, per_row, n_bad

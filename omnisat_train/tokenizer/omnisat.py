@@ -291,14 +291,14 @@ class OmniSATTokenizer:
 
     def _symbols_to_codes(self, ids: Sequence[Sequence[int]], emb: str) -> tuple[np.ndarray, list[str]]:
         stream = self._streams[emb]
-        symbol_rows, n_bad = self.bpe.decode(ids)
+        flat, lengths, n_bad = self.bpe.decode_flat(ids)
+        starts = np.cumsum(lengths) - lengths
         codes = np.full((len(ids), stream.length), -1, dtype=np.int64)
         repairs = [""] * len(ids)
-        lengths = np.array([len(s) for s in symbol_rows])
         ok_len = (lengths == stream.length) & (n_bad == 0)
         if ok_len.any():  # fast path: well-formed lengths, check every symbol's range at once
             rows = np.flatnonzero(ok_len)
-            sym = np.stack([symbol_rows[i] for i in rows])
+            sym = flat[starts[rows, None] + np.arange(stream.length)[None]]
             in_range = (sym >= stream.lo) & (sym < stream.hi)
             codes[rows] = np.where(in_range, sym - stream.lo, -1)
             n_wrong = (~in_range).sum(1)
@@ -308,7 +308,7 @@ class OmniSATTokenizer:
             notes = []
             if n_bad[i]:
                 notes.append(f"{int(n_bad[i])} out-of-range ids dropped")
-            sym = symbol_rows[i][: stream.length]
+            sym = flat[starts[i] : starts[i] + min(lengths[i], stream.length)]
             if lengths[i] > stream.length:
                 notes.append(f"{lengths[i] - stream.length} extra codes dropped")
             elif lengths[i] < stream.length:

@@ -18,10 +18,16 @@ import numpy as np
 import torch
 from torch import nn
 
-#: Rows per block of the CPU nearest-codeword search: a [256, K] distance block stays in L2 cache, and the small
-#: matmul stays single-threaded (on a loaded 2-core machine torch's 2-thread addmm + argmin over [M, K] measured
-#: 4-12x slower than this; torch's argmin over a short last dim alone ~7x slower than numpy's).
-NEAREST_BLOCK = 256
+#: Distance entries (rows x codes) per block of the CPU nearest-codeword search. A small block stays in L2 cache
+#: and, above all, keeps OpenBLAS single-threaded: on the loaded 2-core machine a [256, 8] x [8, 512] block already
+#: crossed its threading threshold and ran 25x slower (1.1 s vs 46 ms for 12k rows), and torch's 2-thread addmm +
+#: argmin over [M, K] measured 4-12x slower than this (torch's argmin over a short last dim alone ~7x slower).
+NEAREST_ENTRIES = 65536
+
+
+def block_rows(codebook_size: int) -> int:
+    """Rows per block for a codebook of this size (256 rows at K=256, 64 at K=1024)."""
+    return max(16, min(1024, NEAREST_ENTRIES // codebook_size))
 
 
 def _nearest(x: torch.Tensor, codebook: torch.Tensor) -> torch.Tensor:
@@ -33,14 +39,15 @@ def _nearest(x: torch.Tensor, codebook: torch.Tensor) -> torch.Tensor:
 
 
 def nearest_np(x: np.ndarray, codebook: np.ndarray) -> np.ndarray:
-    """numpy nearest-codeword search in row blocks (see :data:`NEAREST_BLOCK`): ``[M, d], [K, d] -> [M]`` int64."""
+    """numpy nearest-codeword search in row blocks (see :data:`NEAREST_ENTRIES`): ``[M, d], [K, d] -> [M]`` int64."""
     cbt = np.ascontiguousarray(-2 * codebook.T)
     c2 = (codebook * codebook).sum(1)
     out = np.empty(len(x), dtype=np.int64)
-    for i in range(0, len(x), NEAREST_BLOCK):
-        d = x[i : i + NEAREST_BLOCK] @ cbt
+    rows = block_rows(len(codebook))
+    for i in range(0, len(x), rows):
+        d = x[i : i + rows] @ cbt
         d += c2
-        d.argmin(1, out=out[i : i + NEAREST_BLOCK])
+        d.argmin(1, out=out[i : i + rows])
     return out
 
 
@@ -61,8 +68,9 @@ def rvq_encode_np(x: np.ndarray, codebooks: np.ndarray, tol: float | None = None
     c2 = (codebooks * codebooks).sum(2)  # [L, K]
     limit = None if tol is None else tol * tol * dim
     out = np.zeros((len(x), num_levels), dtype=np.int64)
-    for i in range(0, len(x), NEAREST_BLOCK):
-        r = np.array(x[i : i + NEAREST_BLOCK], dtype=codebooks.dtype)
+    rows = block_rows(codebooks.shape[1])
+    for i in range(0, len(x), rows):
+        r = np.array(x[i : i + rows], dtype=codebooks.dtype)
         active = np.arange(len(r))
         for lvl in range(num_levels):
             if limit is not None:

@@ -110,11 +110,11 @@ def test_bpe_rejects_alphabet_larger_than_vocab_and_flags_bad_ids():
 
 def test_blocked_numpy_search_matches_dense_argmin(ctrl_items):
     """The CPU path (numpy, row blocks) picks the same codewords as one dense distance matrix."""
-    from omnisat_train.tokenizer.rvq import NEAREST_BLOCK, nearest_np, rvq_encode_np
+    from omnisat_train.tokenizer.rvq import block_rows, nearest_np, rvq_encode_np
 
     vq = _rvq(levels=4)
     vq.kmeans_init(ctrl_items, iters=5)
-    x = ctrl_items[: 3 * NEAREST_BLOCK + 17]  # a ragged last block
+    x = ctrl_items[: 3 * block_rows(64) + 17]  # a ragged last block
     cb = vq.codebooks[0]
     dense = torch.cdist(x.double(), cb.double()).argmin(1).numpy()
     assert (nearest_np(x.numpy(), cb.numpy()) == dense).mean() > 0.999  # ties / fp32 rounding only
