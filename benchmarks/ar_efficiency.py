@@ -795,6 +795,7 @@ def run_benchmark(
 
     t_start = time.perf_counter()
     load_start = _load_average()
+    code = _git_state()  # at the start: what this process imported (others may commit while it runs)
     smoke_dir = smoke_dir or work_dir / "smoke"
     data = load_data(smoke_dir, bench.holdout_episodes)
     records = []
@@ -841,7 +842,7 @@ def run_benchmark(
         "train_episodes": {e: [ep.episode_id for ep in data.train_episodes(e)] for e in data.specs},
         "reference": reference,
         "records": records,
-        "code": _git_state(),
+        "code": code,
         "machine": {
             "device": "cuda:" + torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu",
             "cpus": os.cpu_count(),
@@ -870,12 +871,14 @@ def _git_state() -> dict[str, Any]:
 
     def git(*args: str) -> str:
         try:
-            return subprocess.run(["git", *args], capture_output=True, text=True, check=True).stdout.strip()
+            return subprocess.run(["git", *args], capture_output=True, text=True, check=True).stdout.rstrip(
+                "\n"
+            )
         except (OSError, subprocess.CalledProcessError):
             return ""
 
     dirty = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines()]
-    return {"commit": git("rev-parse", "HEAD"), "modified": dirty}
+    return {"commit": git("rev-parse", "HEAD").strip(), "modified": dirty}
 
 
 def _vocab_rows(run: dict[str, Any]) -> int:
