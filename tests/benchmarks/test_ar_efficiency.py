@@ -32,6 +32,8 @@ def test_smoke_mode_runs_every_tokenizer_through_the_same_loop(tmp_path, tmp_pat
                 str(tmp_path / "work"),
                 "--smoke-dir",
                 str(smoke),
+                "--timing-rounds",
+                "2",
             ]
         )
         == 0
@@ -77,6 +79,12 @@ def test_smoke_mode_runs_every_tokenizer_through_the_same_loop(tmp_path, tmp_pat
         assert s["step_time_median_s"] > 0 and s["tokens_per_s"] > 0 and s["chunks_per_step"] > 0
         assert 0 < s["packing_efficiency"] <= 1.0
     assert recs[0]["summary"]["step_time_ratio"] == 1.0 and recs[0]["summary"]["s_per_chunk_ratio"] == 1.0
+    # Round-robin timing: one loop step per tokenizer per round, through the same TrainingRun/train_step.
+    timing = result["interleaved_timing"]
+    assert timing["rounds"] == 2 and all(len(timing["step_s"][t]) == 2 for t in ("omnisat", "fast"))
+    assert (
+        recs[0]["summary"]["interleaved_step_ratio"] == 1.0 and recs[1]["summary"]["interleaved_step_s"] > 0
+    )
     fast = recs[1]["tokenizer_stats"]
     # 1 s of hand keypoints (30 x 60 values): FAST needs hundreds of tokens, robot chunks (5 x 7) a few dozen.
     assert fast["human"]["action_tokens_per_chunk"] > fast["robot"]["action_tokens_per_chunk"]
