@@ -101,12 +101,15 @@ class CodeBPE:
         strings = symbols_to_strings(symbols, self.alphabet_size)
         encodings = self.tokenizer.encode_batch_fast(strings, add_special_tokens=False)
         ids = [e.ids for e in encodings]
-        lengths = np.array([self.token_lengths[i].sum() if i else 0 for i in ids])
-        if (
-            lengths != symbols.shape[1]
-        ).any():  # cannot happen with a full base alphabet; never silent anyway
+        # Symbols per row, from the flat id list (one numpy pass): cannot differ with a full base alphabet, and a
+        # loss would never be silent anyway.
+        counts = np.fromiter(map(len, ids), dtype=np.int64, count=len(ids))
+        flat = np.fromiter(chain.from_iterable(ids), dtype=np.int64, count=int(counts.sum()))
+        row_of = np.repeat(np.arange(len(ids)), counts)
+        lengths = np.bincount(row_of, weights=self.token_lengths[flat], minlength=len(ids))
+        if (lengths != symbols.shape[1]).any():
             bad = int(np.argmax(lengths != symbols.shape[1]))
-            raise RuntimeError(f"BPE encode lost symbols in row {bad}: {lengths[bad]} != {symbols.shape[1]}")
+            raise RuntimeError(f"BPE encode lost symbols in row {bad}: {lengths[bad]:.0f} != {symbols.shape[1]}")
         return ids
 
     def decode(self, ids: Sequence[Sequence[int]]) -> tuple[list[np.ndarray], np.ndarray]:

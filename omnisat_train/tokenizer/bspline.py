@@ -26,6 +26,9 @@ def clamped_uniform_knots(num_ctrl: int, degree: int) -> np.ndarray:
     return np.concatenate([np.zeros(degree), inner, np.ones(degree)])
 
 
+_NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
+
+
 @lru_cache(maxsize=256)
 def basis_matrix(num_steps: int, num_ctrl: int, degree: int) -> np.ndarray:
     """``[T, N]`` float64 basis values at ``t = linspace(0, 1, T)`` (Cox-de Boor, last interval closed)."""
@@ -84,20 +87,38 @@ class BSpline:
         key = (kind, steps, device, dtype)
         if key not in self._cache:
             if kind == "P":
-                if self.ridge == 0 and steps < self.num_ctrl:
-                    raise ValueError(f"T={steps} < N={self.num_ctrl} control points needs ridge > 0")
-                m = _projection(steps, self.num_ctrl, self.degree, self.ridge)
+                m = self._projection(steps)
             else:
                 m = basis_matrix(steps, self.num_ctrl, self.degree)
             self._cache[key] = torch.as_tensor(m, dtype=dtype, device=device)
         return self._cache[key]
 
+    def _projection(self, steps: int) -> np.ndarray:
+        if self.ridge == 0 and steps < self.num_ctrl:
+            raise ValueError(f"T={steps} < N={self.num_ctrl} control points needs ridge > 0")
+        return _projection(steps, self.num_ctrl, self.degree, self.ridge)
+
     def fit(self, y: torch.Tensor) -> torch.Tensor:
         """``[B, T, D]`` trajectories -> ``[B, D, N]`` control points."""
         if y.ndim != 3 or y.shape[1] < 2:
             raise ValueError(f"BSpline.fit expects [B, T>=2, D], got {tuple(y.shape)}")
+        if y.device.type == "cpu" and y.dtype in _NP_DTYPES and not y.requires_grad:
+            return torch.from_numpy(self._fit_np(y.numpy()).astype(_NP_DTYPES[y.dtype], copy=False))
         proj = self._get("P", y.shape[1], y.device, y.dtype)
         return torch.einsum("nt,btd->bdn", proj, y)
+
+    def _fit_np(self, y: np.ndarray) -> np.ndarray:
+        """CPU fit that gives every chunk the same control points whatever batch it comes in.
+
+        torch's batched matmul picks its kernel by batch size, and the last-bit differences that follow (2e-7)
+        flipped near-tie RVQ codes: a third of a small tokenizer's chunks got other ids alone than in a batch.
+        Here each row is one row of a 2-D float64 GEMM (one dot product over T per value, in the same order for
+        any batch) and is rounded to float32 afterwards, so the ids of a chunk do not depend on its neighbours.
+        """
+        b, t, d = y.shape
+        proj_t = self._projection(t).T  # [T, N] float64
+        rows = np.ascontiguousarray(y.transpose(0, 2, 1), dtype=np.float64).reshape(b * d, t)
+        return (rows @ proj_t).reshape(b, d, self.num_ctrl)
 
     def evaluate(self, ctrl: torch.Tensor, horizon: int) -> torch.Tensor:
         """``[B, D, N]`` control points -> ``[B, horizon, D]`` trajectories (any horizon >= 1)."""

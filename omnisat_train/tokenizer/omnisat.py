@@ -209,7 +209,7 @@ class OmniSATTokenizer:
     def control_points(self, x_norm: torch.Tensor, embodiment: str) -> dict[str, torch.Tensor]:
         """Normalized ``[B, T, D]`` -> per group ``[B, |g|, N]`` control points (the consistency encoding)."""
         lay = self.layouts[embodiment]
-        return {g: self.splines[g].fit(x_norm[:, :, list(dims)]) for g, dims in lay.groups.items()}
+        return {g: self.splines[g].fit(_take_dims(x_norm, dims)) for g, dims in lay.groups.items()}
 
     @torch.no_grad()
     def _codes(self, x_norm: torch.Tensor, embodiment: str) -> np.ndarray:
@@ -508,6 +508,20 @@ class OmniSATTokenizer:
         if tok.content_hash != cfg.get("content_hash"):
             raise ValueError(f"{path}: content hash mismatch (files changed or corrupted since save)")
         return tok.to(device)
+
+
+def _take_dims(x: torch.Tensor, dims: Sequence[int]) -> torch.Tensor:
+    """``x[:, :, dims]`` as a view when the dims are a range; on CPU never a torch kernel.
+
+    A torch indexing op between the numpy BLAS calls of the CPU encode left torch's OpenMP workers spinning on
+    the cores OpenBLAS wanted: the spline fit measured 20 ms instead of 1.5 ms for 4096 chunks.
+    """
+    lo, hi = dims[0], dims[-1] + 1
+    if list(dims) == list(range(lo, hi)):
+        return x[:, :, lo:hi]
+    if x.device.type == "cpu":
+        return torch.from_numpy(x.numpy()[:, :, list(dims)])
+    return x[:, :, list(dims)]
 
 
 def _group_sort_key(name: str) -> tuple[int, str]:

@@ -58,31 +58,41 @@ def _np(x: torch.Tensor) -> np.ndarray:
 
 
 def rvq_encode_np(x: np.ndarray, codebooks: np.ndarray, tol: float | None = None) -> np.ndarray:
-    """Greedy residual encode in numpy, block by block through all levels: ``[M, d], [L, K, d] -> [M, L]``.
+    """Greedy residual encode in numpy, level by level: ``[M, d], [L, K, d] -> [M, L]`` int64.
 
     ``tol``: a residual whose RMS is <= tol gets code 0 (the zero codeword, see ``ResidualVQ.residual_tol``); such a
     row keeps its residual, so it is done: later levels skip its search (most rows, at the default tolerance).
+
+    A row's codes do not depend on the other rows: each distance is one dot product over d, computed the same way
+    for every row whatever the block (a test encodes chunks alone and in batches).
     """
-    num_levels, dim = len(codebooks), codebooks.shape[2]
-    cbt = np.ascontiguousarray(-2 * codebooks.transpose(0, 2, 1))  # [L, d, K]
-    c2 = (codebooks * codebooks).sum(2)  # [L, K]
+    num_levels, k, dim = codebooks.shape
+    # Distances up to the constant ||r||²: [r, 1] @ [-2·Cᵀ; ||c||²], the bias folded into the GEMM (a separate add
+    # over [rows, K] cost 40% of the search).
+    table = np.concatenate([-2 * codebooks.transpose(0, 2, 1), (codebooks * codebooks).sum(2)[:, None]], 1)
+    table = np.ascontiguousarray(table)  # [L, d + 1, K]
     limit = None if tol is None else tol * tol * dim
     out = np.zeros((len(x), num_levels), dtype=np.int64)
-    rows = block_rows(codebooks.shape[1])
-    for i in range(0, len(x), rows):
-        r = np.array(x[i : i + rows], dtype=codebooks.dtype)
-        active = np.arange(len(r))
-        for lvl in range(num_levels):
-            if limit is not None:
-                active = active[np.einsum("ij,ij->i", r[active], r[active]) > limit]
-                if not len(active):
-                    break  # every row of the block is within tol: the remaining codes stay 0
-            d = r[active] @ cbt[lvl]
-            d += c2[lvl]
-            idx = d.argmin(1)
-            out[i + active, lvl] = idx
-            if lvl + 1 < num_levels:
-                r[active] -= codebooks[lvl][idx]
+    rows = block_rows(k)
+    r = np.ones((len(x), dim + 1), dtype=codebooks.dtype)  # the residual, with the constant-1 column of `table`
+    r[:, :dim] = x
+    active = np.arange(len(x))
+    dist = np.empty((rows, k), dtype=codebooks.dtype)
+    for lvl in range(num_levels):
+        ra = r[active]
+        if limit is not None:
+            keep = np.einsum("ij,ij->i", ra[:, :dim], ra[:, :dim]) > limit
+            active, ra = active[keep], ra[keep]
+            if not len(active):
+                break  # every row is within tol: the remaining codes stay 0
+        idx = np.empty(len(active), dtype=np.int64)
+        for i in range(0, len(active), rows):
+            d = np.matmul(ra[i : i + rows], table[lvl], out=dist[: min(rows, len(active) - i)])
+            d.argmin(1, out=idx[i : i + rows])
+        out[active, lvl] = idx
+        if lvl + 1 < num_levels:
+            ra[:, :dim] -= codebooks[lvl][idx]
+            r[active] = ra
     return out
 
 

@@ -83,6 +83,31 @@ def test_fit_is_reproducible(panda_episodes, panda_tok):
     assert again.content_hash == panda_tok.content_hash
 
 
+def test_ids_do_not_depend_on_the_batch():
+    """A chunk gets the same ids alone, in a batch, shuffled, and among chunks of other lengths.
+
+    The case that found it: five-step Bridge chunks (the smoke robot data), N=6 > T (ridge), codebooks larger than
+    the data (many near-tie codewords). Last-bit differences of torch's batched spline fit flipped codes: 26 of 75
+    chunks got other ids alone than in their batch.
+    """
+    from omnisat_train.embodiment import load_embodiment_specs
+    from omnisat_train.episodes.episode import Episode
+    from omnisat_train.pretokenize import read_spec_episodes
+    from omnisat_train.smoke import SMOKE_SPECS
+
+    spec = load_embodiment_specs(SMOKE_SPECS)["robot"]
+    episodes = [e.actions for e in read_spec_episodes(spec) if isinstance(e, Episode)]
+    cfg = preset("tiny", num_ctrl=6, num_levels=4, chunk_len=5, steps=30, batch_size=1024, bpe_vocab_size=1024)
+    tok = OmniSATTokenizer.fit(episodes, spec.layout, cfg, embodiment="robot", progress=False)
+    chunks = np.stack([e[i : i + 5] for e in episodes for i in range(0, len(e) - 4, 2)])
+    batch = tok.encode(chunks, "robot")
+    alone = [tok.encode(c[None], "robot")[0] for c in chunks]
+    assert sum(a != b for a, b in zip(alone, batch, strict=True)) == 0
+    perm = np.random.default_rng(0).permutation(len(chunks))
+    assert tok.encode(chunks[perm], "robot") == [batch[i] for i in perm]
+    assert tok.encode([episodes[0][:17], *chunks, episodes[1][:9]], "robot")[1:-1] == batch
+
+
 def test_strict_and_relaxed_decode_of_corrupted_sequences(panda_tok, panda_chunks):
     ids = panda_tok.encode(panda_chunks[:4], "panda")
     corrupted = [ids[0][:-2], [*ids[1], panda_tok.vocab_size + 5], [], ids[3]]
