@@ -24,7 +24,13 @@ from safetensors.numpy import load_file, save_file
 
 from omnisat_train.atomic import atomic_directory
 from omnisat_train.episodes.episode import Episode, chunk_episodes
-from omnisat_train.tokenizer.base import ChunkInput, DecodeResult, TokenizerInputError, as_chunk_list
+from omnisat_train.tokenizer.base import (
+    ChunkInput,
+    DecodeResult,
+    TokenizerInputError,
+    as_chunk_batches,
+    as_chunk_list,
+)
 from omnisat_train.tokenizer.layout import ActionLayout
 from omnisat_train.tokenizer.normalize import NormStats, RunningStats
 
@@ -219,7 +225,16 @@ class BaselineTokenizer:
 
     def normalize(self, chunks: ChunkInput) -> np.ndarray | list[np.ndarray]:
         """Validated chunks -> normalized coded dims ``[B, T, Dc]`` (a list when lengths differ)."""
-        return self._normalized(self.stats, as_chunk_list(chunks, self.layout.dim), self.layout)
+        batches = as_chunk_batches(chunks, self.layout.dim)
+        coded = list(self.layout.coded_dims)
+        normed = [(rows, np.asarray(self.stats.normalize(x), dtype=np.float32)[:, :, coded]) for rows, x in batches]
+        if len(normed) == 1:
+            return normed[0][1]
+        out: list[np.ndarray] = [np.empty(0)] * sum(len(rows) for rows, _ in normed)
+        for rows, x in normed:
+            for i, c in zip(rows, x, strict=True):
+                out[i] = c
+        return out
 
     def encode_report(self, chunks: ChunkInput, embodiment: str | None = None) -> EncodeReport:
         """Encode, clipping out-of-range values, and say which chunks were clipped (for benchmarks and audits)."""

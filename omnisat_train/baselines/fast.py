@@ -106,11 +106,14 @@ class FASTTokenizer(BaselineTokenizer):
 
     @staticmethod
     def _coefficients(x: np.ndarray, config: FASTConfig) -> np.ndarray:
-        c = np.einsum("kt,btd->bkd", dct_matrix(x.shape[1]), x.astype(np.float64))
-        q = np.rint(c * config.scale).astype(np.int64)
-        if config.order == "dof":
-            q = q.transpose(0, 2, 1)
-        return q.reshape(len(q), -1)
+        # One 2-D float64 GEMM over [B·D, T] rows: fast, and each coefficient is the same dot product whatever the
+        # batch (so a chunk's ids do not depend on its neighbours).
+        b, t, d = x.shape
+        rows = np.ascontiguousarray(x.transpose(0, 2, 1), dtype=np.float64).reshape(b * d, t)
+        q = np.rint((rows @ dct_matrix(t).T) * config.scale).astype(np.int64).reshape(b, d, t)  # [B, D, K]
+        if config.order != "dof":
+            q = q.transpose(0, 2, 1)  # frequency-major, as the reference
+        return q.reshape(b, -1)
 
     # --- fit ------------------------------------------------------------------------------------------------------
     @classmethod
@@ -174,9 +177,9 @@ class FASTTokenizer(BaselineTokenizer):
         sym = q - self.min_token
         if self.config.word_split == "reference":
             words = _reference_words(sym, _strings(sym))
-            encs = self.bpe.encode_batch(words, is_pretokenized=True, add_special_tokens=False)
+            encs = self.bpe.encode_batch_fast(words, is_pretokenized=True, add_special_tokens=False)
         else:
-            encs = self.bpe.encode_batch(_strings(sym), add_special_tokens=False)
+            encs = self.bpe.encode_batch_fast(_strings(sym), add_special_tokens=False)
         return [e.ids for e in encs], bad, reasons
 
     @staticmethod

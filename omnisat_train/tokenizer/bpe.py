@@ -48,11 +48,10 @@ class CodeBPE:
             raise ValueError(
                 f"CodeBPE: {alphabet_size - len(present)} base symbols missing from the vocabulary; encoding would be lossy"
             )
+        # Ragged token table: token i is token_symbols[token_starts[i] : token_starts[i] + token_lengths[i]].
         self.token_lengths = np.array([len(t) for t in table], dtype=np.int64)
-        self.max_token_length = int(self.token_lengths.max())
-        self.token_table = np.full((self.vocab_size, self.max_token_length), -1, dtype=np.int64)
-        for i, t in enumerate(table):
-            self.token_table[i, : len(t)] = t
+        self.token_starts = np.cumsum(self.token_lengths) - self.token_lengths
+        self.token_symbols = np.fromiter(chain.from_iterable(table), dtype=np.int64)
 
     # -- construction ---------------------------------------------------------------------------------------
     @classmethod
@@ -126,6 +125,9 @@ class CodeBPE:
         n_bad = np.bincount(row_of[bad], minlength=len(ids))
         flat, row_of = flat[~bad], row_of[~bad]
         sym_len = self.token_lengths[flat]
-        symbols = self.token_table[flat][np.arange(self.max_token_length)[None] < sym_len[:, None]]
+        # Ragged gather: output position j of token n reads token_symbols[token_starts[flat[n]] + j].
+        out_start = np.cumsum(sym_len) - sym_len
+        gather = np.arange(int(sym_len.sum())) + np.repeat(self.token_starts[flat] - out_start, sym_len)
+        symbols = self.token_symbols[gather]
         per_row = np.bincount(row_of, weights=sym_len, minlength=len(ids)).astype(np.int64)
         return symbols, per_row, n_bad
