@@ -101,6 +101,17 @@ def load_split(name: str, root: Path, seed: int = 0, horizon: int | None = None)
     }
 
 
+def throughput_batch(data: dict) -> np.ndarray:
+    """``THROUGHPUT_BATCH`` distinct T-step windows of the train episodes (stride 1, a fixed random pick; tiled
+    only when a dataset has fewer windows). Tiling the few test chunks would time the BPE's word cache, not BPE."""
+    if "_throughput_batch" not in data:
+        windows, _ = chunk_episodes(data["train"], data["T"], 1)
+        rng = np.random.default_rng(0)
+        pick = rng.permutation(len(windows))[:THROUGHPUT_BATCH]
+        data["_throughput_batch"] = np.resize(windows[pick], (THROUGHPUT_BATCH, *windows.shape[1:]))
+    return data["_throughput_batch"]
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Measurement
 
@@ -182,8 +193,8 @@ def measure(
         rec["codebook_usage"] = tok.codebook_usage(test, emb)
     if "fit_mae_norm" in rec:
         rec["quant_mae_norm"] = rec["mae_norm"] - rec["fit_mae_norm"]
-    # Throughput at batch 4096 (test chunks tiled), encode includes BPE; best of 3 (the machine is shared).
-    batch = np.resize(test, (THROUGHPUT_BATCH, *test.shape[1:]))
+    # Throughput at batch 4096 distinct chunks, encode includes BPE; best of 3 (the machine is shared).
+    batch = throughput_batch(data)
     enc_s, dec_s = [], []
     for _ in range(3):
         t0 = time.perf_counter()
