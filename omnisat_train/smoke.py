@@ -18,6 +18,7 @@ shard by shard. ``data_mixing/cpu_smoke.yaml`` mixes the two shard sets (its pat
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -33,8 +34,16 @@ SMOKE_DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "smoke"
 SMOKE_SPECS = SMOKE_DATA_DIR / "embodiments.yaml"
 MANIFEST = "smoke.json"
 #: Bump when the build changes what it produces: an old out_dir is then rebuilt instead of reused.
-SMOKE_VERSION = 1
+#: 2: batch-independent OmniSAT encode (a few near-tie codes differ from version 1's shards).
+SMOKE_VERSION = 2
+#: Written when a build starts: a partial build of another version is cleared, not resumed.
+BUILDING = "building.json"
+#: Everything a build writes under out_dir (``tokenized/`` holds the shards made with other action tokenizers).
+_PATH_FIELDS = ("shards", "text_tokenizer", "vqvae", "action_tokenizer")
+_BUILD_PARTS = ("text_tokenizer", "vqvae", "action_tokenizer", "shards", "tokenized", MANIFEST, BUILDING)
 SEED = 0
+
+log = logging.getLogger(__name__)
 
 
 def tiny_vqvae_config():
@@ -127,11 +136,12 @@ def load_smoke_artifacts(out_dir: str | Path) -> SmokeArtifacts | None:
     d = json.loads(manifest.read_text())
     if d.get("version") != SMOKE_VERSION:
         return None
-    a = d["artifacts"]
+    a, root = d["artifacts"], Path(out_dir).resolve()
+    # Paths are stored relative to out_dir, so a moved or copied build stays usable.
     return SmokeArtifacts(
-        root=Path(a["root"]), shards=Path(a["shards"]), text_tokenizer=Path(a["text_tokenizer"]),
-        vqvae=Path(a["vqvae"]), action_tokenizer=Path(a["action_tokenizer"]),
-        action_tokenizer_hash=a["action_tokenizer_hash"], embodiments=tuple(a["embodiments"]),
+        root=root, shards=root / a["shards"], text_tokenizer=root / a["text_tokenizer"], vqvae=root / a["vqvae"],
+        action_tokenizer=root / a["action_tokenizer"], action_tokenizer_hash=a["action_tokenizer_hash"],
+        embodiments=tuple(a["embodiments"]),
     )  # fmt: skip
 
 
@@ -148,6 +158,8 @@ def build_smoke_shards(
     if not SMOKE_SPECS.is_file():
         raise FileNotFoundError(f"bundled smoke data not found at {SMOKE_DATA_DIR} (needs a repo checkout)")
     out.mkdir(parents=True, exist_ok=True)
+    _clear_other_version(out)
+    atomic_write_json(out / BUILDING, {"version": SMOKE_VERSION})
     specs = load_embodiment_specs(SMOKE_SPECS)
     episodes = {name: read_spec_episodes(spec) for name, spec in specs.items()}
 
@@ -164,8 +176,28 @@ def build_smoke_shards(
         action_tokenizer=out / "action_tokenizer", action_tokenizer_hash=action.content_hash,
         embodiments=tuple(specs),
     )  # fmt: skip
-    atomic_write_json(out / MANIFEST, {"version": SMOKE_VERSION, "artifacts": artifacts.to_dict()})
+    stored = {k: (str(Path(v).relative_to(out)) if k in _PATH_FIELDS else v) for k, v in artifacts.to_dict().items()
+              if k != "root"}  # fmt: skip
+    atomic_write_json(out / MANIFEST, {"version": SMOKE_VERSION, "artifacts": stored})
+    (out / BUILDING).unlink()
     return artifacts
+
+
+def _clear_other_version(out: Path) -> None:
+    """Remove the parts of a build made by another smoke version (complete or not); a same-version partial build
+    is kept and resumed. Only the names a build writes are touched."""
+    import shutil
+
+    marks = [json.loads(f.read_text()).get("version") for f in (out / MANIFEST, out / BUILDING) if f.is_file()]
+    if not marks or all(v == SMOKE_VERSION for v in marks):
+        return
+    log.warning("%s: smoke build of version %s, this is version %d: rebuilding", out, marks, SMOKE_VERSION)
+    for name in _BUILD_PARTS:
+        path = out / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
 
 
 def smoke_sample_builder(artifacts: SmokeArtifacts, max_length: int = 8192):

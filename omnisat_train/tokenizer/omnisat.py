@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -493,6 +494,14 @@ class OmniSATTokenizer:
         if cfg.get("tokenizer_class") != "OmniSATTokenizer" or cfg.get("format_version") != FORMAT_VERSION:
             raise ValueError(
                 f"{path}: unsupported tokenizer class/version {cfg.get('tokenizer_class')}/{cfg.get('format_version')}"
+            )
+        # Every field is stored: one missing means another version wrote the file, and today's default for it
+        # could change the ids (and the content hash would not match). Say so instead of a hash mismatch.
+        missing_fields = sorted({f.name for f in dataclasses.fields(OmniSATConfig)} - set(cfg["config"]))
+        if missing_fields:
+            raise ValueError(
+                f"{path}: tokenizer_config.json lacks config fields {missing_fields} (written by another version "
+                "of omnisat-train); refit the tokenizer, or add the fields with the values that version used"
             )
         config = OmniSATConfig.from_dict(cfg["config"])
         layouts = {n: ActionLayout.from_dict(d) for n, d in cfg["layouts"].items()}

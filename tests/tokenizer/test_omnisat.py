@@ -1,6 +1,7 @@
 """OmniSATTokenizer end to end on real robosuite Panda teleop data (tiny preset for speed)."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -73,6 +74,13 @@ def test_save_load_identical_ids(panda_tok, panda_chunks, tmp_path):
     stats = (tmp_path / "tok" / "norm_stats.json").read_text().replace('"count": ', '"count": 1')
     (tmp_path / "tok" / "norm_stats.json").write_text(stats)
     with pytest.raises(ValueError, match="content hash mismatch"):
+        OmniSATTokenizer.from_pretrained(tmp_path / "tok")
+    # A file from a version without some config field: named, not reported as corruption.
+    cfg_file = tmp_path / "tok" / "tokenizer_config.json"
+    cfg = json.loads(cfg_file.read_text())
+    del cfg["config"]["residual_tol"]
+    cfg_file.write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match=r"lacks config fields \['residual_tol'\]"):
         OmniSATTokenizer.from_pretrained(tmp_path / "tok")
 
 
