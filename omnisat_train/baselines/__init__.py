@@ -4,6 +4,7 @@ from omnisat_train.baselines.beast import BEASTConfig, BEASTTokenizer
 from omnisat_train.baselines.binning import BinningConfig, BinningTokenizer
 from omnisat_train.baselines.common import BaselineTokenizer, EncodeReport
 from omnisat_train.baselines.fast import FASTConfig, FASTTokenizer
+from omnisat_train.baselines.multi import PerEmbodimentTokenizer
 
 __all__ = [
     "BEASTConfig",
@@ -14,4 +15,5 @@ __all__ = [
     "EncodeReport",
     "FASTConfig",
     "FASTTokenizer",
+    "PerEmbodimentTokenizer",
 ]

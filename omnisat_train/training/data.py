@@ -43,8 +43,14 @@ _DONE = "done.json"
 
 
 def load_action_tokenizer(path: str | Path) -> Any:
-    """A saved action tokenizer of any kind: OmniSAT, or a baseline (FAST, BEAST, binning) by its ``kind``."""
-    from omnisat_train.baselines import BEASTTokenizer, BinningTokenizer, FASTTokenizer
+    """A saved action tokenizer of any kind: OmniSAT, or a baseline (FAST, BEAST, binning, or one of them per
+    embodiment) by its ``kind``."""
+    from omnisat_train.baselines import (
+        BEASTTokenizer,
+        BinningTokenizer,
+        FASTTokenizer,
+        PerEmbodimentTokenizer,
+    )
     from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
 
     path = Path(path)
@@ -52,7 +58,9 @@ def load_action_tokenizer(path: str | Path) -> Any:
     if not config.is_file():
         raise FileNotFoundError(f"{path}: no tokenizer_config.json (not a saved action tokenizer)")
     kind = json.loads(config.read_text()).get("kind")
-    baselines = {cls.kind: cls for cls in (FASTTokenizer, BEASTTokenizer, BinningTokenizer)}
+    baselines = {
+        cls.kind: cls for cls in (FASTTokenizer, BEASTTokenizer, BinningTokenizer, PerEmbodimentTokenizer)
+    }
     if kind is None:
         return OmniSATTokenizer.from_pretrained(path)
     if kind not in baselines:

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from omnisat_train.baselines import BinningTokenizer, FASTTokenizer
-from omnisat_train.baselines.multi import PerEmbodimentTokenizer
+from omnisat_train.baselines import BinningTokenizer, FASTTokenizer, PerEmbodimentTokenizer
 from omnisat_train.tokenizer.base import TokenizerInputError
 from omnisat_train.tokenizer.layout import ActionLayout
 
@@ -43,6 +42,11 @@ def test_fast_members_get_disjoint_ranges_and_round_trip(tmp_path):
     tok.save_pretrained(tmp_path / "tok")
     back = PerEmbodimentTokenizer.from_pretrained(tmp_path / "tok")
     assert back.content_hash == tok.content_hash and back.encode(chunks, embodiment="hand") == ids
+    # The training side reads it by its kind, like every other saved action tokenizer.
+    from omnisat_train.training.data import load_action_tokenizer
+
+    loaded = load_action_tokenizer(tmp_path / "tok")
+    assert isinstance(loaded, PerEmbodimentTokenizer) and loaded.content_hash == tok.content_hash
 
 
 def test_binning_members_share_ids_and_clipping_is_counted():
