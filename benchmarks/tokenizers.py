@@ -2,7 +2,7 @@
 
     .venv/bin/python -m benchmarks.tokenizers --quick          # CI-sized, < 5 min on 2 cores
     .venv/bin/python -m benchmarks.tokenizers                  # full sweeps (long: OmniSAT fits dominate)
-    .venv/bin/python -m benchmarks.tokenizers --root PATH      # dev data folder (default: ../shared/data)
+    .venv/bin/python -m benchmarks.tokenizers --root PATH      # dev data (default: ../shared/data, else tests/data)
 
 (Run it as a module from the repo root: run as a script, this file's folder comes first on the import path and
 ``tokenizers.py`` would shadow the Hugging Face ``tokenizers`` package.)
@@ -590,11 +590,19 @@ def run_omnisat_grid(data: dict, quick: bool, steps: int, only: set[str] | None 
     return out
 
 
+def default_root() -> Path:
+    """The dev data next to the checkout (``../shared/data``) or, on a user's clone, the bundled test slices."""
+    repo = Path(__file__).resolve().parents[1]
+    shared = repo.parent / "shared" / "data"
+    return shared if shared.is_dir() else repo / "tests" / "data"
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="CI-sized run (< 5 min on 2 cores)")
-    p.add_argument("--root", type=Path, default=Path(__file__).resolve().parents[1] / ".." / "shared" / "data",
-                   help="folder with the dev datasets (default: ../shared/data; tests/data works for a smoke run)")  # fmt: skip
+    p.add_argument("--root", type=Path, default=default_root(),
+                   help="folder with the dev datasets (default: ../shared/data where it exists, else the bundled "
+                   "tests/data slices)")  # fmt: skip
     p.add_argument("--datasets", default=None, help="comma-separated subset of " + ",".join(DATASETS))
     p.add_argument("--methods", default="fast,beast,binning,omnisat", help="comma-separated method families")
     p.add_argument("--sweeps", default="grid,pooled,horizon,speed",
