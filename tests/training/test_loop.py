@@ -8,6 +8,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 from pathlib import Path
 
@@ -92,7 +93,9 @@ def test_sigterm_then_resume_continues_exactly(smoke_dir, tmp_path, straight):
     first_progress = json.loads((first.checkpoint / "training_state" / "progress.json").read_text())
     assert progress["wandb_run_id"] == first_progress["wandb_run_id"] is not None
     runs = list((tmp_path / "cpu_smoke" / "wandb").glob("offline-run-*"))
-    assert runs and all(r.name.endswith(progress["wandb_run_id"]) for r in runs)
+    # offline-run-<time>-<id>; wandb appends "-1" when the resumed run starts in the same second.
+    same_run = re.compile(rf"offline-run-\d{{8}}_\d{{6}}-{progress['wandb_run_id']}(-\d+)?")
+    assert runs and all(same_run.fullmatch(r.name) for r in runs), [r.name for r in runs]
 
     # Resuming a finished run does nothing; a fresh start in its directory is refused (it would mix two runs).
     again = loop.train(smoke_cfg(smoke_dir, tmp_path, "--resume"))
