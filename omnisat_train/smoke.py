@@ -184,14 +184,17 @@ def build_smoke_shards(
 
 
 def _clear_other_version(out: Path) -> None:
-    """Remove the parts of a build made by another smoke version (complete or not); a same-version partial build
-    is kept and resumed. Only the names a build writes are touched."""
+    """Remove the parts of a build made by another smoke version (complete or not), or by an unknown one (parts
+    without a version mark); a same-version partial build is kept and resumed. Only the names a build writes are
+    touched."""
     import shutil
 
     marks = [json.loads(f.read_text()).get("version") for f in (out / MANIFEST, out / BUILDING) if f.is_file()]
-    if not marks or all(v == SMOKE_VERSION for v in marks):
+    if marks and all(v == SMOKE_VERSION for v in marks):
         return
-    log.warning("%s: smoke build of version %s, this is version %d: rebuilding", out, marks, SMOKE_VERSION)
+    if not marks and not any((out / name).exists() for name in _BUILD_PARTS):
+        return  # an empty (or unrelated) directory
+    log.warning("%s: smoke build of version %s, this is version %d: rebuilding", out, marks or "unknown", SMOKE_VERSION)
     for name in _BUILD_PARTS:
         path = out / name
         if path.is_dir():

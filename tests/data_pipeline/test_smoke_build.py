@@ -36,3 +36,8 @@ def test_another_versions_build_is_cleared(tmp_path):
     (out / smoke_mod.BUILDING).write_text(json.dumps({"version": SMOKE_VERSION}))
     smoke_mod._clear_other_version(out)
     assert (out / "action_tokenizer").is_dir()
+
+    # Parts with no version mark at all (an interrupted build of an older version): cleared too.
+    (out / smoke_mod.BUILDING).unlink()
+    smoke_mod._clear_other_version(out)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
