@@ -24,10 +24,12 @@ _EXPORTS = {
     "GroupConfig": "omnisat_train.tokenizer.config",
     "OmniSATTokenizer": "omnisat_train.tokenizer.omnisat",
     "EmbodimentData": "omnisat_train.tokenizer.omnisat",
+    "PacketGrammar": "omnisat_train.tokenizer.grammar",
     # baselines
     "FASTTokenizer": "omnisat_train.baselines",
     "BEASTTokenizer": "omnisat_train.baselines",
     "BinningTokenizer": "omnisat_train.baselines",
+    "PerEmbodimentTokenizer": "omnisat_train.baselines",
     # episodes
     "Episode": "omnisat_train.episodes",
     # plugin core

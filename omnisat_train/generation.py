@@ -1,9 +1,13 @@
 """From generated tokens back to actions: constrained decoding of one action packet, then a relaxed decode.
 
 Inside a packet (after ``<|action start|>``, before ``<|action end|>``) only action ids and ``<|action end|>`` may
-be generated, so every generated id is an action id by construction. The packet's ids go through the action
-tokenizer's relaxed decode (``strict=False``), which always returns a chunk plus a validity flag; a packet that hit
-the token limit without ``<|action end|>`` is flagged invalid too. Nothing here returns a silent all-zero chunk.
+be generated, so every generated id is an action id by construction. With ``structured=True`` the packet follows
+the tokenizer's :class:`~omnisat_train.tokenizer.grammar.PacketGrammar` as well: at each stream position only the
+ids whose symbols fit there, and ``<|action end|>`` exactly when the packet is complete, so every closed packet
+decodes strictly (what a deployed policy wants; leave it off to measure how often the model itself gets the
+structure right). The packet's ids go through the action tokenizer's relaxed decode (``strict=False``), which always
+returns a chunk plus a validity flag; a packet that hit the token limit without ``<|action end|>`` is flagged invalid
+too. Nothing here returns a silent all-zero chunk.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from torch import nn
 from transformers import LogitsProcessor
 
 from omnisat_train.tokenizer.base import ActionTokenizer, DecodeResult
+from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.vocab import ActionVocab
 
 
@@ -27,9 +32,15 @@ class ActionPacketLogitsProcessor(LogitsProcessor):
     many action ids.
     """
 
-    def __init__(self, vocab: ActionVocab, max_packet_tokens: int | None = None) -> None:
+    def __init__(
+        self, vocab: ActionVocab, max_packet_tokens: int | None = None, grammar: PacketGrammar | None = None
+    ) -> None:
         self.vocab = vocab
         self.max_packet_tokens = max_packet_tokens
+        if grammar is not None and grammar.allowed.shape[1] > vocab.size:
+            raise ValueError(f"grammar over {grammar.allowed.shape[1]} ids, the action vocab has {vocab.size}")
+        self.grammar = grammar
+        self._grammar_t: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def __call__(self, input_ids: torch.LongTensor, scores: torch.FloatTensor) -> torch.FloatTensor:
         v = self.vocab
@@ -39,9 +50,12 @@ class ActionPacketLogitsProcessor(LogitsProcessor):
         inside = last_start > last_end
         if not inside.any():
             return scores
-        allowed = torch.zeros(scores.shape[-1], dtype=torch.bool, device=scores.device)
-        allowed[v.first_id : v.first_id + v.size] = True
-        allowed[v.action_end_id] = True
+        if self.grammar is not None:
+            allowed = self._grammar_allowed(input_ids, last_start, scores.shape[-1])
+        else:
+            allowed = torch.zeros(scores.shape[-1], dtype=torch.bool, device=scores.device)
+            allowed[v.first_id : v.first_id + v.size] = True
+            allowed[v.action_end_id] = True
         masked = scores.masked_fill(~allowed, float("-inf"))
         if self.max_packet_tokens is not None:
             full = inside & (input_ids.shape[1] - 1 - last_start >= self.max_packet_tokens)
@@ -50,6 +64,25 @@ class ActionPacketLogitsProcessor(LogitsProcessor):
                 only_end[:, v.action_end_id] = 0.0
                 masked = torch.where(full[:, None], only_end, masked)
         return torch.where(inside[:, None], masked, scores)
+
+    def _grammar_allowed(self, input_ids: torch.Tensor, last_start: torch.Tensor, width: int) -> torch.Tensor:
+        """``[B, width]``: per row, the ids that fit the packet's next stream position (end only once complete)."""
+        v, g = self.vocab, self.grammar
+        if self._grammar_t is None or self._grammar_t[0].device != input_ids.device:
+            self._grammar_t = (
+                torch.as_tensor(g.token_lengths, device=input_ids.device),
+                torch.as_tensor(g.allowed, device=input_ids.device),
+            )
+        lengths, table = self._grammar_t
+        # Stream position = symbols of the action ids after the row's last <|action start|>.
+        pos = torch.arange(input_ids.shape[1], device=input_ids.device)
+        local = input_ids - v.first_id
+        in_packet = (pos[None] > last_start[:, None]) & (local >= 0) & (local < len(lengths))
+        p = torch.where(in_packet, lengths[local.clamp(0, len(lengths) - 1)], 0).sum(1).clamp(max=g.length)
+        allowed = torch.zeros(len(input_ids), width, dtype=torch.bool, device=input_ids.device)
+        allowed[:, v.first_id : v.first_id + table.shape[1]] = table[p]
+        allowed[:, v.action_end_id] = p == g.length
+        return allowed
 
 
 @dataclass
@@ -92,6 +125,7 @@ def predict_actions(
     *,
     max_new_tokens: int = 256,
     do_sample: bool = False,
+    structured: bool = False,
     **generate_kwargs: object,
 ) -> ActionPrediction:
     """Generate one action packet after each prompt and decode it into a ``[horizon, D]`` chunk.
@@ -105,15 +139,22 @@ def predict_actions(
         embodiment: which embodiment's layout and normalization to decode with.
         horizon: chunk length T in steps.
         max_new_tokens: packet length limit; a packet still open then is decoded but flagged invalid.
+        structured: follow the tokenizer's packet grammar (``action_tokenizer.packet_grammar(embodiment,
+            horizon)``): every packet closed within ``max_new_tokens`` is well formed and decodes strictly.
     """
     action_vocab.check_tokenizer(action_tokenizer)
     action_vocab.embodiment_index(embodiment)
+    grammar = None
+    if structured:
+        if not hasattr(action_tokenizer, "packet_grammar"):
+            raise TypeError(f"{type(action_tokenizer).__name__} has no packet_grammar: use structured=False")
+        grammar = action_tokenizer.packet_grammar(embodiment, horizon)
     device = next(model.parameters()).device
     ids = _as_prompt_batch(prompt_ids, action_vocab).to(device)
     out = model.generate(
         input_ids=ids,
         attention_mask=torch.ones_like(ids),
-        logits_processor=[ActionPacketLogitsProcessor(action_vocab)],
+        logits_processor=[ActionPacketLogitsProcessor(action_vocab, grammar=grammar)],
         max_new_tokens=max_new_tokens,
         eos_token_id=action_vocab.action_end_id,
         pad_token_id=action_vocab.action_end_id,

@@ -17,6 +17,7 @@ import torch
 
 from omnisat_train.baselines.common import BaselineTokenizer, fixed_length_bins
 from omnisat_train.tokenizer.bspline import BSpline
+from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
 
 
@@ -129,6 +130,9 @@ class BEASTTokenizer(BaselineTokenizer):
         )
         ids = q.transpose(0, 2, 1).reshape(len(q), -1)  # control-point-major
         return ids.tolist(), bad, reasons
+
+    def _grammar(self, horizon: int) -> PacketGrammar:
+        return PacketGrammar.fixed_length(self.config.num_basis * len(self.coded), self.config.num_bins)
 
     def _decode_norm(self, ids, horizon: int, strict: bool):
         n, dc, bins = self.config.num_basis, len(self.coded), self.config.num_bins

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from omnisat_train.baselines.common import BaselineTokenizer, fixed_length_bins
+from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
 
 
@@ -51,6 +52,9 @@ class BinningTokenizer(BaselineTokenizer):
         n = self.config.num_bins
         q = np.clip(np.floor((x.astype(np.float64) + 1.0) / 2.0 * n), 0, n - 1).astype(np.int64)
         return q.reshape(len(q), -1).tolist(), bad, reasons
+
+    def _grammar(self, horizon: int) -> PacketGrammar:
+        return PacketGrammar.fixed_length(horizon * len(self.coded), self.config.num_bins)
 
     def _decode_norm(self, ids, horizon: int, strict: bool):
         n, dc = self.config.num_bins, len(self.coded)

@@ -31,6 +31,7 @@ from omnisat_train.tokenizer.base import (
     as_chunk_batches,
     as_chunk_list,
 )
+from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
 from omnisat_train.tokenizer.normalize import NormStats, RunningStats
 
@@ -149,6 +150,7 @@ class BaselineTokenizer:
         self.config, self.layout, self.embodiment = config, layout, embodiment
         self.stats, self.state, self.extra = stats, state, extra
         self.coded = np.asarray(layout.coded_dims, dtype=np.int64)
+        self._grammars: dict[int, PacketGrammar] = {}
         self._setup()
 
     # --- hooks ----------------------------------------------------------------------------------------------------
@@ -216,6 +218,18 @@ class BaselineTokenizer:
     @property
     def embodiments(self) -> list[str]:
         return [self.embodiment]
+
+    def packet_grammar(self, embodiment: str | None = None, horizon: int | None = None) -> PacketGrammar:
+        """Which ids may come next at each position of a ``horizon``-step packet (constrained generation)."""
+        self._check_embodiment(embodiment)
+        if horizon is None or int(horizon) < 1:
+            raise ValueError(f"{type(self).__name__}.packet_grammar needs the horizon (>= 1), got {horizon!r}")
+        if int(horizon) not in self._grammars:
+            self._grammars[int(horizon)] = self._grammar(int(horizon))
+        return self._grammars[int(horizon)]
+
+    def _grammar(self, horizon: int) -> PacketGrammar:
+        raise NotImplementedError(f"{type(self).__name__} has no packet grammar")
 
     def _check_embodiment(self, embodiment: str | None) -> None:
         if embodiment is not None and embodiment != self.embodiment:

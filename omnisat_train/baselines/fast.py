@@ -21,6 +21,7 @@ import numpy as np
 from tokenizers import Tokenizer, models, trainers
 
 from omnisat_train.baselines.common import BaselineTokenizer
+from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
 
 # Symbol s -> one code point: the BMP private-use area, then supplementary private-use area A (no surrogates).
@@ -216,6 +217,12 @@ class FASTTokenizer(BaselineTokenizer):
                 repairs[b] = "; ".join(notes)
             out[b] = sym + self.min_token
         return out, valid, repairs
+
+    def _grammar(self, horizon: int) -> PacketGrammar:
+        """Any coefficient fits any position; a packet is exactly ``horizon x D`` coefficients."""
+        n = horizon * len(self.coded)
+        alphabet = self.max_token - self.min_token + 1
+        return PacketGrammar.from_tokens(self._id_symbols, np.zeros(n, np.int64), np.full(n, alphabet))
 
     def _decode_norm(self, ids, horizon: int, strict: bool):
         dc = len(self.coded)

@@ -27,6 +27,7 @@ import numpy as np
 from omnisat_train.atomic import atomic_directory
 from omnisat_train.baselines.common import BaselineTokenizer
 from omnisat_train.tokenizer.base import ChunkInput, DecodeResult, TokenizerInputError
+from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
 from omnisat_train.tokenizer.normalize import NormStats
 
@@ -112,6 +113,11 @@ class PerEmbodimentTokenizer:
         name, tok = self._member(embodiment)
         off = self.offsets[name]
         return tok.decode([[int(i) - off for i in seq] for seq in ids], horizon, strict=strict)
+
+    def packet_grammar(self, embodiment: str | None = None, horizon: int | None = None) -> PacketGrammar:
+        """The member's packet grammar, in this tokenizer's id space (other members' ids never allowed)."""
+        name, tok = self._member(embodiment)
+        return tok.packet_grammar(name, horizon).shifted(self.offsets[name], self.vocab_size)
 
     # --- artifacts ------------------------------------------------------------------------------------------------
     def _config_json(self) -> dict:

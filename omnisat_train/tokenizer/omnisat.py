@@ -27,6 +27,7 @@ from .base import ChunkInput, DecodeResult, TokenizerInputError, as_chunk_batche
 from .bpe import CodeBPE
 from .bspline import BSpline
 from .config import OmniSATConfig
+from .grammar import PacketGrammar
 from .layout import ActionLayout
 from .normalize import NormStats
 from .rvq import ResidualVQ
@@ -152,6 +153,7 @@ class OmniSATTokenizer:
         self.bpe = bpe
         self.fit_report = fit_report or {}
         self._hash: str | None = None
+        self._grammars: dict[str, PacketGrammar] = {}
 
     # -- basic properties -----------------------------------------------------------------------------------
     def symbol_offset(self, group: str, level: int) -> int:
@@ -169,6 +171,18 @@ class OmniSATTokenizer:
     def codes_per_chunk(self, embodiment: str | None = None) -> int:
         """Base symbols (RVQ codes) per chunk before BPE: coded DoFs × levels."""
         return self._streams[self._embodiment(embodiment)].length
+
+    def packet_grammar(self, embodiment: str | None = None, horizon: int | None = None) -> PacketGrammar:
+        """Which ids may come next at each position of a packet (constrained generation, see
+        :mod:`~omnisat_train.tokenizer.grammar`). The code stream does not depend on the horizon."""
+        self._require_bpe()
+        emb = self._embodiment(embodiment)
+        if emb not in self._grammars:
+            stream, bpe = self._streams[emb], self.bpe
+            starts, lengths = bpe.token_starts, bpe.token_lengths
+            symbols = [bpe.token_symbols[a : a + n] for a, n in zip(starts, lengths, strict=True)]
+            self._grammars[emb] = PacketGrammar.from_tokens(symbols, stream.lo, stream.hi)
+        return self._grammars[emb]
 
     def layout(self, embodiment: str | None = None) -> ActionLayout:
         return self.layouts[self._embodiment(embodiment)]

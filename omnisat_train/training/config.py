@@ -287,6 +287,9 @@ class EvalConfig:
     """Action steps decoded and compared per chunk; None uses the chunk length of the data."""
     plot_episodes: int = 1
     """Decoded-vs-true trajectory plots logged per embodiment at each evaluation."""
+    structured: bool = False
+    """Generate packets under the tokenizer's packet grammar (every packet decodes strictly, as a deployed policy
+    would run); off, ``eval/invalid_frac`` measures how well the model has learned the packet structure itself."""
 
     def __post_init__(self) -> None:
         _check(self.every_steps >= 0, "eval.every_steps must be >= 0")

@@ -142,8 +142,9 @@ def decoded_action_metrics(
     rank: int = 0,
     world: int = 1,
     synced_gpus: bool = False,
+    structured: bool = False,
 ) -> EvalReport:
-    """Generate and decode every keyframe's packet; ``eval/mae/<emb>`` (original units, first ``horizon`` steps of
+    """Generate and decode every keyframe's packet (under the packet grammar with ``structured``); ``eval/mae/<emb>`` (original units, first ``horizon`` steps of
     each chunk), ``eval/invalid_frac/<emb>``, ``eval/chunks/<emb>``, plus trajectories for plotting."""
     # Work items: one per keyframe of every episode with ground-truth actions, in the window its sample has.
     items: list[_Item] = []
@@ -173,9 +174,11 @@ def decoded_action_metrics(
         ks = batches[bi]
         ep0 = episodes[items[ks[0]].episode]
         chunk_len = int(ep0.actions.shape[1])
+        if structured:  # room for a packet of single-symbol tokens: under the grammar it always closes
+            limit = max(limit, action_tokenizer.packet_grammar(ep0.embodiment, chunk_len).length + 1)
         pred = predict_actions(
             model, np.stack([items[k].prompt for k in ks]), vocab, action_tokenizer, ep0.embodiment, chunk_len,
-            max_new_tokens=limit, use_cache=True, synced_gpus=synced_gpus,
+            max_new_tokens=limit, use_cache=True, synced_gpus=synced_gpus, structured=structured,
         )  # fmt: skip
         if real:
             results += [(k, pred.actions[i], bool(pred.valid[i])) for i, k in enumerate(ks)]
@@ -234,6 +237,7 @@ def evaluate(
     world: int = 1,
     synced_gpus: bool = False,
     autocast: Callable[[], Any] | None = None,
+    structured: bool = False,
 ) -> EvalReport:
     """Both measurements on ``episodes``; call on every rank with the unwrapped model in eval mode."""
     forced = teacher_forced_metrics(
@@ -242,7 +246,7 @@ def evaluate(
     )  # fmt: skip
     report = decoded_action_metrics(
         model, episodes, builder=builder, vocab=builder.vocab, action_tokenizer=action_tokenizer, horizon=horizon,
-        plot_episodes=plot_episodes, rank=rank, world=world, synced_gpus=synced_gpus,
+        plot_episodes=plot_episodes, rank=rank, world=world, synced_gpus=synced_gpus, structured=structured,
     )  # fmt: skip
     report.metrics.update(forced)
     return report

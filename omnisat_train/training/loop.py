@@ -669,7 +669,7 @@ class TrainingRun:
             rows_per_batch=self.cfg.train.micro_batch_size, loss_config=self.loss_config,
             action_tokenizer=self.action_tokenizer, device=acc.device, horizon=self.cfg.eval.horizon,
             plot_episodes=self.cfg.eval.plot_episodes, rank=acc.process_index, world=self.world,
-            synced_gpus=self.zero3, autocast=acc.autocast,
+            synced_gpus=self.zero3, autocast=acc.autocast, structured=self.cfg.eval.structured,
         )  # fmt: skip
         self.model.train()
         report.metrics["perf/eval_s"] = time.perf_counter() - t0

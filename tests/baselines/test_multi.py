@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from omnisat_train.baselines import BinningTokenizer, FASTTokenizer, PerEmbodimentTokenizer
+from omnisat_train.baselines import BEASTTokenizer, BinningTokenizer, FASTTokenizer, PerEmbodimentTokenizer
 from omnisat_train.tokenizer.base import TokenizerInputError
 from omnisat_train.tokenizer.layout import ActionLayout
 
@@ -61,3 +61,26 @@ def test_binning_members_share_ids_and_clipping_is_counted():
     with pytest.raises(TokenizerInputError, match="unknown embodiment 'arm'"):
         tok.decode([[1, 2]], 10, "arm")
     assert tok.content_hash != _fit(BinningTokenizer, shared=False).content_hash
+
+
+@pytest.mark.parametrize("cls, shared", [(FASTTokenizer, False), (BinningTokenizer, True), (BEASTTokenizer, True)])
+def test_packet_grammar_accepts_real_packets_and_only_strict_decodable_ones(cls, shared):
+    """Every real encoding fits the grammar; every packet a constrained decoder can produce decodes strictly; for
+    FAST the other member's ids are never allowed."""
+    tok = _fit(cls, shared)
+    chunks = np.stack(_walks(6, 10, 4, 3))
+    g = tok.packet_grammar("hand", 10)
+    assert all(g.check(ids) for ids in tok.encode(chunks, embodiment="hand"))
+    if not shared:
+        assert not g.allowed[:, : tok.offsets["hand"]].any()
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        p, seq = 0, []
+        while p < g.length:
+            v = int(rng.choice(np.flatnonzero(g.allowed[p])))
+            seq.append(v)
+            p += int(g.token_lengths[v])
+        assert g.check(seq)
+        tok.decode([seq], 10, "hand", strict=True)  # raises on a malformed packet
+    with pytest.raises(ValueError, match="needs the horizon"):
+        tok.members["hand"].packet_grammar("hand")

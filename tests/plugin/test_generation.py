@@ -99,3 +99,40 @@ def test_predict_actions_checks_the_tokenizer(vocab, other_action_tokenizer):
         predict_actions(
             torch.nn.Linear(1, 1), np.array([3]), vocab, other_action_tokenizer, "bridge", HORIZON
         )
+
+
+@pytest.mark.parametrize("make", [tiny_emu3, tiny_qwen2])
+def test_structured_generation_gives_packets_that_decode_strictly(make, text_tokenizer, action_tokenizer):
+    """A random (untrained) model's packets: unconstrained they are malformed; with the packet grammar every one is
+    complete and well formed, closed exactly when the stream is full."""
+    torch.manual_seed(0)
+    model = make(len(text_tokenizer))
+    vocab = add_action_tokens(model, action_tokenizer)
+    prompts = np.stack([np.array([2, 5 + i, 7, vocab.embodiment_tag_id("bridge")]) for i in range(4)])
+    grammar = action_tokenizer.packet_grammar("bridge")
+    free = predict_actions(model, prompts, vocab, action_tokenizer, "bridge", HORIZON, max_new_tokens=64,
+                           do_sample=True)  # fmt: skip
+    pred = predict_actions(model, prompts, vocab, action_tokenizer, "bridge", HORIZON, max_new_tokens=64,
+                           do_sample=True, structured=True)  # fmt: skip
+    assert not free.valid.all()  # the random model does not produce the structure by itself
+    assert pred.valid.all() and pred.repairs == ["", "", "", ""]
+    assert all(grammar.check(ids) for ids in pred.action_ids)
+    strict = action_tokenizer.decode(pred.action_ids, HORIZON, "bridge")  # raises on any malformed packet
+    np.testing.assert_allclose(pred.actions, strict, rtol=0, atol=1e-6)
+
+
+def test_processor_follows_the_grammar(vocab, action_tokenizer):
+    g = action_tokenizer.packet_grammar("bridge")
+    proc = ActionPacketLogitsProcessor(vocab, grammar=g)
+    first = int(np.flatnonzero(g.allowed[0])[0])
+    ids = torch.tensor([[5, vocab.action_start_id, vocab.first_id + first]])
+    out = proc(ids, torch.zeros(1, vocab.vocab_size))
+    p = int(g.token_lengths[first])
+    ok = torch.zeros(vocab.vocab_size, dtype=torch.bool)
+    ok[vocab.first_id : vocab.first_id + g.allowed.shape[1]] = torch.from_numpy(g.allowed[p])
+    assert torch.equal(~torch.isinf(out[0]), ok)  # exactly the ids that fit position p; no end yet
+    # A complete packet allows only <|action end|>.
+    enc = action_tokenizer.encode(np.zeros((1, HORIZON, 7), np.float32), "bridge")[0]
+    full = torch.tensor([[5, vocab.action_start_id, *[vocab.first_id + i for i in enc]]])
+    out = proc(full, torch.zeros(1, vocab.vocab_size))
+    assert (~torch.isinf(out[0])).nonzero().flatten().tolist() == [vocab.action_end_id]

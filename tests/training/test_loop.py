@@ -147,6 +147,18 @@ def test_checkpoint_tree_loads_for_inference(straight):
     assert pred.actions.shape == (1, 30, 60) and np.isfinite(pred.actions).all()
 
 
+def test_structured_eval_decodes_every_packet(smoke_dir, tmp_path, straight):
+    """Two steps leave the model far from emitting well-formed packets by itself (the plain eval's invalid fraction);
+    under the packet grammar every held-back packet decodes strictly."""
+    run = loop.train(smoke_cfg(smoke_dir, tmp_path, "--train.max_steps", "2", "--eval.every_steps", "2",
+                               "--eval.structured", "true"))  # fmt: skip
+    assert run.status == "completed" and run.eval["step"] == 2
+    for emb in ("robot", "human"):
+        assert run.eval[f"eval/invalid_frac/{emb}"] == 0.0 and run.eval[f"eval/chunks/{emb}"] >= 2
+        assert math.isfinite(run.eval[f"eval/mae/{emb}"])
+    assert straight.eval["eval/invalid_frac/robot"] > 0  # unconstrained, the same tiny model's packets are not
+
+
 def test_metrics_jsonl_and_offline_wandb_files(straight):
     run = straight.run_dir
     records = read_metrics_jsonl(run / "metrics.jsonl")
