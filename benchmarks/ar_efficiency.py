@@ -130,6 +130,9 @@ class BenchConfig:
     timing_rounds: int = 0
     """Extra round-robin timing: this many rounds of one optimizer step per tokenizer, rotating the order, so every
     tokenizer sees the same machine load (0: off). Its first ``timing_warmup`` rounds are left out."""
+    structured: bool = False
+    """Evaluate with packets generated under each tokenizer's packet grammar (``eval.structured``): every packet
+    decodes strictly, so the MAE compares what each model learned even before it produces the structure itself."""
 
 
 MODES: dict[str, BenchConfig] = {
@@ -200,7 +203,8 @@ def recipe(bench: BenchConfig, work_dir: Path, run_name: str, smoke_dir: Path | 
         train=TrainConfig(lr=bench.lr, global_batch_size=bench.global_batch_size,
                           micro_batch_size=bench.micro_batch_size, mixed_precision=bench.mixed_precision,
                           max_steps=bench.steps, warmup_steps=bench.warmup_steps, seed=0),
-        eval=EvalConfig(every_steps=bench.eval_every, holdout_episodes=bench.holdout_episodes, plot_episodes=0),
+        eval=EvalConfig(every_steps=bench.eval_every, holdout_episodes=bench.holdout_episodes, plot_episodes=0,
+                        structured=bench.structured),
         # One checkpoint, at the end (the loop always writes one); keep_last=1 keeps the work dir small.
         checkpoint=CheckpointConfig(every_steps=bench.steps, keep_last=1),
         logging=LoggingConfig(wandb_mode="disabled", every_steps=1),
@@ -635,7 +639,8 @@ def markdown(result: dict[str, Any]) -> str:
     lines = [
         f"# AR efficiency ({result['mode']}): the training loop with each action tokenizer",
         "",
-        f"`python -m benchmarks.ar_efficiency{'' if result['mode'] == 'full' else ' --mode ' + result['mode']}` "
+        f"`python -m benchmarks.ar_efficiency{'' if result['mode'] == 'full' else ' --mode ' + result['mode']}"
+        f"{' --structured' if result['bench'].get('structured') else ''}` "
         f"on {result['machine']['device']} ({result['machine']['cpus']} CPUs, load average "
         f"{result['machine']['load_average_start']} at start); total {result['total_s']:.0f} s.",
         "",
@@ -655,8 +660,10 @@ def markdown(result: dict[str, Any]) -> str:
         "a shared machine's drifting load leaks into it); `interleaved` = medians of "
         f"{result.get('interleaved_timing', {}).get('rounds', 0)} round-robin rounds of one loop step per "
         "tokenizer (same load for all: the like-for-like ratio). MAE in original units (m / rad / gripper for robot, ≈ m for human) on the "
-        "held-back episodes via generation + relaxed decode; `target` = "
-        f"{result['bench']['mae_target_fraction']} x the constant predictor's MAE.",
+        "held-back episodes via generation + relaxed decode"
+        + (" (structured: packets generated under each tokenizer's packet grammar, so every packet decodes strictly "
+           "and `invalid` is 0 by construction)" if result["bench"].get("structured") else "")
+        + f"; `target` = {result['bench']['mae_target_fraction']} x the constant predictor's MAE.",
         "",
         "## Tokens and time",
         "",
@@ -910,6 +917,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="run the round-robin timing for this results JSON's runs, then render it",
     )
     p.add_argument("--timing-rounds", type=int, help="round-robin timing rounds (overrides the mode's)")
+    p.add_argument("--structured", action="store_true",
+                   help="evaluate under each tokenizer's packet grammar; results are ar_efficiency[_<mode>]_structured.*")  # fmt: skip
     p.add_argument("--smoke-dir", type=Path, help="smoke build to (re)use (default: <work-dir>/<mode>/smoke)")
     p.add_argument(
         "--threads",
@@ -967,8 +976,10 @@ def _run(args: argparse.Namespace, p: argparse.ArgumentParser) -> int:
         bench = dataclasses.replace(bench, steps=args.steps, eval_every=min(bench.eval_every, args.steps))
     if args.timing_rounds is not None:
         bench = dataclasses.replace(bench, timing_rounds=args.timing_rounds)
-    stem = "ar_efficiency" if mode == "full" else f"ar_efficiency_{mode}"
-    work_dir = args.work_dir / mode
+    if args.structured:
+        bench = dataclasses.replace(bench, structured=True)
+    stem = ("ar_efficiency" if mode == "full" else f"ar_efficiency_{mode}") + ("_structured" if args.structured else "")
+    work_dir = args.work_dir / (mode + ("_structured" if args.structured else ""))
     result = run_benchmark(bench, out_dir=args.out, work_dir=work_dir, stem=stem, smoke_dir=args.smoke_dir)
     print(markdown(result))
     print(
