@@ -206,13 +206,16 @@ class BaselineTokenizer:
 
     @staticmethod
     def _normalized(
-        stats: NormStats, chunks: list[np.ndarray], layout: ActionLayout
+        stats: NormStats, chunks: np.ndarray | list[np.ndarray], layout: ActionLayout
     ) -> np.ndarray | list[np.ndarray]:
+        """Normalized coded dims: one pass over a ``[B, T, D]`` array (or a list of equal-length chunks, stacked);
+        a list of mixed lengths stays a list."""
         coded = list(layout.coded_dims)
-        out = [np.asarray(stats.normalize(c), dtype=np.float32)[:, coded] for c in chunks]
-        if len({len(c) for c in out}) == 1:
-            return np.stack(out)
-        return out
+        if not isinstance(chunks, np.ndarray) and len({len(c) for c in chunks}) == 1:
+            chunks = np.stack(chunks)
+        if isinstance(chunks, np.ndarray):
+            return np.asarray(stats.normalize(chunks), dtype=np.float32)[:, :, coded]
+        return [np.asarray(stats.normalize(c), dtype=np.float32)[:, coded] for c in chunks]
 
     # --- protocol -------------------------------------------------------------------------------------------------
     @property
@@ -239,16 +242,14 @@ class BaselineTokenizer:
 
     def normalize(self, chunks: ChunkInput) -> np.ndarray | list[np.ndarray]:
         """Validated chunks -> normalized coded dims ``[B, T, Dc]`` (a list when lengths differ)."""
-        batches = as_chunk_batches(chunks, self.layout.dim)
-        coded = list(self.layout.coded_dims)
-        normed = [(rows, np.asarray(self.stats.normalize(x), dtype=np.float32)[:, :, coded]) for rows, x in batches]
-        if len(normed) == 1:
-            return normed[0][1]
-        out: list[np.ndarray] = [np.empty(0)] * sum(len(rows) for rows, _ in normed)
-        for rows, x in normed:
+        batches = as_chunk_batches(chunks, self.layout.dim)  # one vectorized check for a [B, T, D] array
+        if len(batches) == 1:
+            return self._normalized(self.stats, batches[0][1], self.layout)
+        items: list[np.ndarray] = [np.empty(0)] * sum(len(rows) for rows, _ in batches)
+        for rows, x in batches:  # back to the caller's order
             for i, c in zip(rows, x, strict=True):
-                out[i] = c
-        return out
+                items[i] = c
+        return self._normalized(self.stats, items, self.layout)
 
     def encode_report(self, chunks: ChunkInput, embodiment: str | None = None) -> EncodeReport:
         """Encode, clipping out-of-range values, and say which chunks were clipped (for benchmarks and audits)."""
