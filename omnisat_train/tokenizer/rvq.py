@@ -39,16 +39,9 @@ def _nearest(x: torch.Tensor, codebook: torch.Tensor) -> torch.Tensor:
 
 
 def nearest_np(x: np.ndarray, codebook: np.ndarray) -> np.ndarray:
-    """numpy nearest-codeword search in row blocks (see :data:`NEAREST_ENTRIES`): ``[M, d], [K, d] -> [M]`` int64."""
-    cbt = np.ascontiguousarray(-2 * codebook.T)
-    c2 = (codebook * codebook).sum(1)
-    out = np.empty(len(x), dtype=np.int64)
-    rows = block_rows(len(codebook))
-    for i in range(0, len(x), rows):
-        d = x[i : i + rows] @ cbt
-        d += c2
-        d.argmin(1, out=out[i : i + rows])
-    return out
+    """numpy nearest-codeword search: ``[M, d], [K, d] -> [M]`` int64. The one-level case of :func:`rvq_encode_np`,
+    so k-means, the training path and the encode all pick codewords with the same arithmetic."""
+    return rvq_encode_np(x, codebook[None])[:, 0]
 
 
 def _np(x: torch.Tensor) -> np.ndarray:
