@@ -27,20 +27,12 @@ class PacketGrammar:
     """``[length + 1, V]`` bool: token ``v`` may start at position ``p``; row ``length`` (packet full) is all False."""
 
     @classmethod
-    def from_tokens(
-        cls, token_symbols: list[np.ndarray], lo: np.ndarray, hi: np.ndarray, vocab_size: int | None = None
-    ) -> PacketGrammar:
-        """``token_symbols[v]``: the symbols token ``v`` expands to; position ``p`` accepts ``lo[p] <= s < hi[p]``.
-
-        ``vocab_size`` (>= the number of tokens) leaves the ids above the tokenizer's own never allowed (a padded
-        range)."""
+    def from_tokens(cls, token_symbols: list[np.ndarray], lo: np.ndarray, hi: np.ndarray) -> PacketGrammar:
+        """``token_symbols[v]``: the symbols token ``v`` expands to; position ``p`` accepts ``lo[p] <= s < hi[p]``."""
         length = len(lo)
-        n_tok = len(token_symbols)
-        v = vocab_size or n_tok
-        lengths = np.zeros(v, dtype=np.int64)
-        lengths[:n_tok] = [len(s) for s in token_symbols]
+        lengths = np.array([len(s) for s in token_symbols], dtype=np.int64)
         width = int(lengths.max(initial=1))
-        table = np.full((v, width), -1, dtype=np.int64)  # [V, max symbols], -1 past a token's end
+        table = np.full((len(lengths), width), -1, dtype=np.int64)  # [V, max symbols], -1 past a token's end
         for i, s in enumerate(token_symbols):
             table[i, : len(s)] = s
         # Positions padded past the end accept nothing, so a token running over the end never fits.

@@ -10,7 +10,7 @@ def test_tokens_fit_where_their_symbols_fit():
     lo, hi = np.array([0, 2, 0]), np.array([2, 4, 2])
     tokens = [np.array([0]), np.array([1]), np.array([2]), np.array([3]), np.array([0, 2]), np.array([2, 1]),
               np.array([0, 2, 0]), np.array([1, 1])]  # fmt: skip
-    g = PacketGrammar.from_tokens(tokens, lo, hi, vocab_size=10)
+    g = PacketGrammar.from_tokens(tokens, lo, hi).shifted(0, 10)  # ids 8, 9: a padded id range
     allowed = {p: np.flatnonzero(g.allowed[p]).tolist() for p in range(4)}
     assert allowed == {0: [0, 1, 4, 6], 1: [2, 3, 5], 2: [0, 1], 3: []}  # ids 8, 9 (padding) never
     assert g.check([4, 0]) and g.check([6]) and g.check([0, 5])
