@@ -726,6 +726,14 @@ def plot(result: dict[str, Any], out_dir: Path, stem: str) -> list[str]:
 
     embs = result["embodiments"]
     paths = []
+
+    def save(fig: Any, title: str, name: str) -> None:
+        fig.suptitle(title)
+        fig.tight_layout()
+        fig.savefig(out_dir / name, dpi=110)
+        plt.close(fig)
+        paths.append(name)
+
     for xkey, xlabel, suffix in (
         ("step", "optimizer step", "step"),
         ("train_s", "training wall time (s)", "wall"),
@@ -746,12 +754,7 @@ def plot(result: dict[str, Any], out_dir: Path, stem: str) -> list[str]:
             ax.set_title(f"{e}: held-back episodes")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
-        fig.suptitle(f"AR efficiency ({result['mode']}): MAE vs {xlabel}")
-        fig.tight_layout()
-        path = out_dir / f"{stem}_mae_vs_{suffix}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path.name)
+        save(fig, f"AR efficiency ({result['mode']}): MAE vs {xlabel}", f"{stem}_mae_vs_{suffix}.png")
 
     # Training loss (the loop's step-global L) against steps and training wall time.
     fig, axes = plt.subplots(1, 2, figsize=(10.4, 4))
@@ -764,12 +767,7 @@ def plot(result: dict[str, Any], out_dir: Path, stem: str) -> list[str]:
         ax.set_ylabel("training loss")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(f"AR efficiency ({result['mode']}): training loss")
-    fig.tight_layout()
-    path = out_dir / f"{stem}_loss.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    paths.append(path.name)
+    save(fig, f"AR efficiency ({result['mode']}): training loss", f"{stem}_loss.png")
     return paths
 
 
