@@ -220,13 +220,18 @@ def holdout_key(embodiment: str, episode_id: str) -> str:
     return hashlib.sha256(f"{embodiment}/{episode_id}".encode()).hexdigest()
 
 
+def _journal_entries(reader: Any) -> list[dict[str, Any]] | None:
+    """The per-episode entries of a shard's journal (``shard-*.json``, written with every tar), None without one."""
+    journal = reader.path.with_suffix(".json")
+    return json.loads(journal.read_text()).get("episodes") if journal.is_file() else None
+
+
 def source_episode_ids(source: SourceIndex) -> list[str]:
-    """Episode ids of a source in its flat-index order: from the shard journals (``shard-*.json``, written with
-    every tar), falling back to each sample's small json member."""
+    """Episode ids of a source in its flat-index order: from the shard journals, falling back to each sample's
+    small json member."""
     ids: list[str] = []
     for reader, count in zip(source.readers, source.counts):
-        journal = reader.path.with_suffix(".json")
-        entries = json.loads(journal.read_text()).get("episodes") if journal.is_file() else None
+        entries = _journal_entries(reader)
         if entries is not None and len(entries) == count:
             ids += [e["episode_id"] for e in entries]
         else:
@@ -304,10 +309,10 @@ def estimate_steps_per_epoch(
         views = {p: len(ShardSet.open(p).meta["spec"].get("camera_views") or []) for p in sets}
         i = 0
         for reader in src.readers:
-            journal = reader.path.with_suffix(".json")
-            if not journal.is_file():
-                raise ShardFormatError(f"{journal}: missing shard journal (needed for the epoch length)")
-            entries = json.loads(journal.read_text())["episodes"]
+            entries = _journal_entries(reader)
+            if entries is None:
+                journal = reader.path.with_suffix(".json")
+                raise ShardFormatError(f"{journal}: no shard journal with an episode list (needed for the epoch length)")
             nv = views[reader.path.parent]
             for e in entries:
                 if (s, i) not in held_idx:
