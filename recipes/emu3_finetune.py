@@ -4,10 +4,13 @@
     accelerate launch --config_file launch/accelerate_8gpu_zero2.yaml recipes/emu3_finetune.py --config emu3_8b
     torchrun --nproc_per_node 2 recipes/emu3_finetune.py --distributed.expected_world_size 2   # 2 CPU ranks
     python recipes/emu3_finetune.py --help                                       # every field, documented
+    python -m omnisat_train.training.launcher recipes/emu3_finetune.py          # accelerate launch, preemptible
 
 Exit status: 0 when the run completed, 75 after a SIGTERM/SIGUSR1 checkpoint (requeue with ``--resume``), 1 when
 it stopped on non-finite losses (a checkpoint of the last good weights is written first), 2 when the run directory
-already holds another run (``--resume`` continues it).
+already holds another run or another run is using it (``--resume`` continues a stopped one). ``accelerate launch``
+reports every non-zero status as 1 (143 after a SIGTERM) and gives a SIGTERM'd trainer 5 s: launch through
+``python -m omnisat_train.training.launcher`` (same arguments) where requeue-on-75 matters.
 """
 
 import logging
@@ -15,6 +18,7 @@ import sys
 
 from omnisat_train.training.checkpoint import PREEMPTED_EXIT_CODE
 from omnisat_train.training.config import parse_cli
+from omnisat_train.training.launcher import report_exit_status
 from omnisat_train.training.loop import train
 
 
@@ -22,11 +26,13 @@ def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         result = train(parse_cli())
-    except FileExistsError as e:  # the run directory already holds a run: say what to do, no traceback
+    except FileExistsError as e:  # the run directory holds or runs another run: say what to do, no traceback
         print(f"error: {e}", file=sys.stderr)
         return 2
     return {"completed": 0, "preempted": PREEMPTED_EXIT_CODE}.get(result.status, 1)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    report_exit_status(code)
+    sys.exit(code)

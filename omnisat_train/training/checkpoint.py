@@ -14,13 +14,18 @@
                 deepspeed/state/...      DeepSpeed engine shards: fp32 master weights, Adam moments (with it)
                 rng_state_rank{r}.safetensors      python, numpy, torch (and CUDA) generators of rank r
                 data_state_rank{r}.json            rank r's data-loader position
-        last -> 000500                   symlink, replaced atomically
         .tmp-000600/                     a checkpoint being written (never a checkpoint until renamed)
 
 Every rank calls :func:`save_checkpoint` (ZeRO-3 gathers weights and DeepSpeed writes shards collectively).
 Everything is written under ``.tmp-<step>``; after a barrier rank 0 renames it to ``<step>`` -- the commit
-point -- then moves ``last`` and prunes old checkpoints. A crash at any moment leaves the previous checkpoint
-intact and nothing partial that :func:`find_latest_checkpoint` would pick; the next save cleans up.
+point, and the only one: the newest checkpoint is found by scanning (:func:`find_latest_checkpoint`), not
+through a ``last`` link that a crash between two renames could leave one checkpoint behind -- then prunes old
+checkpoints. A crash at any moment leaves the previous checkpoint intact and nothing partial that
+:func:`find_latest_checkpoint` would pick; the next save cleans up.
+
+Loading names the file and what is wrong with it (:class:`CheckpointError`). Resuming a DeepSpeed checkpoint
+unpickles the engine's state (``torch.load(weights_only=False)``, DeepSpeed's own loader): only checkpoints the
+run directory wrote itself are loaded unless the caller says it trusts the writer.
 
 Under DeepSpeed the optimizer state is partitioned inside the engine, so the engine writes it
 (``engine.save_checkpoint``, what ``accelerator.save_state`` calls for DeepSpeed too; calling it directly avoids
@@ -39,19 +44,20 @@ import shutil
 import signal
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 CHECKPOINTS = "checkpoints"
 PRETRAINED_MODEL = "pretrained_model"
 TRAINING_STATE = "training_state"
-LAST = "last"
 MANIFEST = "omnisat_checkpoint.json"
 RUN_CONFIG = "train_config.json"
 #: Exit status after a signal-triggered checkpoint (EX_TEMPFAIL): launch/slurm_emu3_8b.sh requeues on it.
@@ -61,6 +67,27 @@ _STEP_DIR = re.compile(r"^\d{6,}$")
 _DS_TAG = "state"
 _RESERVED = {"config.json", "generation_config.json", "model.safetensors", "model.safetensors.index.json",
              MANIFEST, RUN_CONFIG}  # fmt: skip
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, unreadable or malformed; the message names the file."""
+
+
+@contextmanager
+def _reading(path: str | os.PathLike) -> Iterator[None]:
+    """Any error while loading ``path`` becomes a :class:`CheckpointError` that names it."""
+    try:
+        yield
+    except CheckpointError:
+        raise
+    except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError, SafetensorError) as e:
+        raise CheckpointError(f"{path}: cannot load it ({type(e).__name__}: {e})") from e
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """A json file of a checkpoint; errors name the file."""
+    with _reading(path):
+        return json.loads(Path(path).read_text())
 
 
 @dataclass
@@ -197,7 +224,6 @@ def save_checkpoint(
             shutil.rmtree(replaced)
         else:
             os.rename(tmp, final)
-        _point_last(root, final.name)
         if keep_last is not None:
             prune_checkpoints(run_dir, keep_last)
     accelerator.wait_for_everyone()
@@ -217,21 +243,14 @@ def prune_checkpoints(run_dir: str | os.PathLike, keep_last: int) -> list[Path]:
     return old
 
 
-def _point_last(root: Path, name: str) -> None:
-    tmp_link = root / f".{LAST}.tmp-{os.getpid()}"
-    if tmp_link.is_symlink() or tmp_link.exists():
-        tmp_link.unlink()
-    os.symlink(name, tmp_link)  # relative: the run directory can move
-    os.replace(tmp_link, root / LAST)
-
-
 def _remove_stale(root: Path) -> None:
     """Clean up after a crashed save: partial temp dirs and half-deleted pruned checkpoints go; a replaced
     checkpoint whose replacement never landed comes back (it was renamed whole)."""
     for p in root.iterdir():
         if p.name.startswith(".replaced-") and not (root / p.name.removeprefix(".replaced-")).exists():
             os.rename(p, root / p.name.removeprefix(".replaced-"))
-        elif p.name.startswith((".tmp-", ".pruned-", ".replaced-", f".{LAST}.tmp")):
+        elif p.name.startswith((".tmp-", ".pruned-", ".replaced-", ".last.tmp")) or p.name == "last":
+            # "last" / ".last.tmp-*": the link older versions kept; a stale one would point at a pruned step
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)
             else:
@@ -313,8 +332,14 @@ def _save_optimizer(optimizer: Any, state_dir: Path) -> None:
 
 
 def _load_optimizer(optimizer: Any, state_dir: Path) -> None:
-    tensors = load_file(str(state_dir / "optimizer_state.safetensors"))
-    meta = json.loads((state_dir / "optimizer_param_groups.json").read_text())
+    with _reading(state_dir / "optimizer_state.safetensors"):
+        tensors = load_file(str(state_dir / "optimizer_state.safetensors"))
+    meta = read_json(state_dir / "optimizer_param_groups.json")
+    with _reading(state_dir / "optimizer_param_groups.json"):
+        _load_optimizer_state(optimizer, tensors, meta)
+
+
+def _load_optimizer_state(optimizer: Any, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
     state: dict[int, dict[str, Any]] = {}
     for flat, value in [*tensors.items(), *meta["scalars"].items()]:
         idx, key = flat.split(".", 1)
@@ -357,9 +382,14 @@ def load_rng_state(path: str | os.PathLike) -> None:
     """Restore what :func:`save_rng_state` wrote (CUDA states only where the device count matches)."""
     from safetensors import safe_open
 
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata()
-        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open is not a Mapping)
+    with _reading(path):
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata()
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open is not a Mapping)
+        _restore_rng(meta, tensors)
+
+
+def _restore_rng(meta: dict[str, str], tensors: dict[str, torch.Tensor]) -> None:
     random.setstate(
         (int(meta["python_version"]), tuple(tensors["python"].tolist()), json.loads(meta["python_gauss"]))
     )
@@ -386,6 +416,7 @@ def load_training_state(
     scheduler: Any = None,
     restore_rng: bool = True,
     allow_world_size_change: bool = False,
+    trust_deepspeed_state: bool = True,
 ) -> TrainingProgress:
     """Restore weights, optimizer, scheduler, RNG and this rank's data state from a checkpoint written by
     :func:`save_checkpoint`; call on every rank after ``accelerator.prepare``. Returns the progress to continue
@@ -393,6 +424,8 @@ def load_training_state(
 
     RNG and data-loader states are per rank, so a different world size is an error unless
     ``allow_world_size_change`` (then both start fresh and the data position is approximate).
+    ``trust_deepspeed_state=False`` refuses a DeepSpeed engine state (it is unpickled); the loop passes False for
+    a checkpoint outside its own run directory unless configured otherwise.
     """
     checkpoint = Path(checkpoint)
     state = checkpoint / TRAINING_STATE
@@ -400,9 +433,11 @@ def load_training_state(
         raise FileNotFoundError(
             f"{checkpoint} is not a complete checkpoint (no {TRAINING_STATE}/progress.json)"
         )
-    meta = json.loads((state / "progress.json").read_text())
-    saved_world = meta.pop("world_size")
-    meta.pop("distributed_type")
+    meta = read_json(state / "progress.json")
+    with _reading(state / "progress.json"):
+        saved_world = meta.pop("world_size")
+        meta.pop("distributed_type")
+        progress = TrainingProgress(**meta)
     same_world = saved_world == accelerator.num_processes
     if not same_world and not allow_world_size_change:
         raise ValueError(
@@ -412,6 +447,13 @@ def load_training_state(
         )
 
     if _is_deepspeed_engine(accelerator, model):
+        if not trust_deepspeed_state:
+            raise CheckpointError(
+                f"{checkpoint}: refusing to load a DeepSpeed engine state this run did not write. DeepSpeed loads it "
+                "with torch.load(weights_only=False), which runs any code a crafted file contains. If you trust "
+                "whoever wrote it, pass --checkpoint.trust_foreign_deepspeed_state (or start from its weights: "
+                f"--model.path {checkpoint / PRETRAINED_MODEL})"
+            )
         path, _ = model.load_checkpoint(
             str(state / "deepspeed"), tag=_DS_TAG, load_module_strict=True, load_optimizer_states=True,
             load_lr_scheduler_states=False,
@@ -423,15 +465,18 @@ def load_training_state(
         if optimizer is not None:
             _load_optimizer(optimizer, state)
     if scheduler is not None:
-        scheduler.load_state_dict(json.loads((state / "scheduler_state.json").read_text()))
+        sched = read_json(state / "scheduler_state.json")
+        with _reading(state / "scheduler_state.json"):
+            scheduler.load_state_dict(sched)
 
     rank = accelerator.process_index
     data_state: dict[str, Any] = {}
     if same_world:
         if restore_rng:
             load_rng_state(state / f"rng_state_rank{rank}.safetensors")
-        data_state = json.loads((state / f"data_state_rank{rank}.json").read_text())
-    return TrainingProgress(**meta, data_state=data_state)
+        data_state = read_json(state / f"data_state_rank{rank}.json")
+    progress.data_state = data_state
+    return progress
 
 
 def load_pretrained_weights(module: torch.nn.Module, directory: str | os.PathLike) -> None:
@@ -440,14 +485,16 @@ def load_pretrained_weights(module: torch.nn.Module, directory: str | os.PathLik
     directory = Path(directory)
     index = directory / "model.safetensors.index.json"
     if index.is_file():
-        files = sorted(set(json.loads(index.read_text())["weight_map"].values()))
+        with _reading(index):
+            files = sorted(set(read_json(index)["weight_map"].values()))
     elif (directory / "model.safetensors").is_file():
         files = ["model.safetensors"]
     else:
         raise FileNotFoundError(f"no safetensors weights in {directory}")
     loaded: dict[str, torch.Tensor] = {}
     for name in files:
-        loaded.update(load_file(str(directory / name)))
+        with _reading(directory / name):
+            loaded.update(load_file(str(directory / name)))
     missing, unexpected = module.load_state_dict(loaded, strict=False)
     own = module.state_dict()
     loaded_ptrs = {own[k].data_ptr() for k in loaded if k in own}
@@ -460,7 +507,7 @@ def load_pretrained_weights(module: torch.nn.Module, directory: str | os.PathLik
 
 def read_manifest(checkpoint: str | os.PathLike) -> dict[str, Any]:
     """The ``pretrained_model/omnisat_checkpoint.json`` manifest of a checkpoint."""
-    return json.loads((Path(checkpoint) / PRETRAINED_MODEL / MANIFEST).read_text())
+    return read_json(Path(checkpoint) / PRETRAINED_MODEL / MANIFEST)
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -305,6 +305,10 @@ class CheckpointConfig:
     """Write a checkpoint every this many optimizer steps (and at the end, on preemption, on a NaN stop)."""
     keep_last: int = 3
     """Numbered checkpoints kept; older ones are deleted after a new one is complete."""
+    trust_foreign_deepspeed_state: bool = False
+    """DeepSpeed's engine state loads with ``torch.load(weights_only=False)``: unpickling can run arbitrary code.
+    Resuming this run directory's own checkpoints is allowed; ``--resume_from`` another run's DeepSpeed checkpoint
+    needs this set, as a statement that you trust whoever wrote it."""
 
     def __post_init__(self) -> None:
         _check(self.every_steps >= 1, "checkpoint.every_steps must be >= 1")

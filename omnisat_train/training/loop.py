@@ -45,6 +45,7 @@ from omnisat_train.loss import KINDS, LossMetrics, TargetCounts, grad_divisor, v
 from omnisat_train.loss import LossConfig as CoreLossConfig
 from omnisat_train.packing import PackedBatch, PackingCollator
 from omnisat_train.training.config import ModelConfig, RecipeConfig, config_to_dict, save_config_json
+from omnisat_train.training.resume_check import apply_optimizer_settings
 
 log = logging.getLogger("omnisat_train.train")
 
@@ -288,9 +289,13 @@ def train(
     # Accelerator(deepspeed_plugin=...) exports ACCELERATE_USE_DEEPSPEED=true for the whole process, which the
     # next run would read as "launched with DeepSpeed".
     exported = os.environ.get("ACCELERATE_USE_DEEPSPEED")
+    run = None
     try:
-        return TrainingRun(cfg, action_tokenizer=action_tokenizer, on_step=on_step).run()
+        run = TrainingRun(cfg, action_tokenizer=action_tokenizer, on_step=on_step)
+        return run.run()
     finally:
+        if run is not None:
+            run.lock.release()
         # accelerate keeps process-wide singletons; the next train() in this process (a benchmark comparing
         # tokenizers, a test) must configure its own. The process group itself stays up for reuse.
         AcceleratorState._reset_state(reset_partial_state=True)
@@ -344,6 +349,7 @@ class TrainingRun:
             log.info("launch: %s", json.dumps(self.launch))
         set_seed(cfg.train.seed)
         self.run_dir = cfg.run_dir
+        self.lock = self._lock_run_dir()
         self.checkpoint_to_resume = self._checkpoint_to_resume()
 
         # -- data: shards (built on the main process first, reused by the others), tokenizers, held-back split --
@@ -420,6 +426,24 @@ class TrainingRun:
             return torch.float16
         return torch.float32
 
+    def _lock_run_dir(self) -> Any:
+        """The main process locks the run directory; every rank fails together if another run holds it."""
+        from omnisat_train.training.run_lock import RunDirectoryInUse, RunLock
+
+        lock, error = RunLock(self.run_dir), None
+        if self.main:
+            try:
+                lock.acquire()
+            except RunDirectoryInUse as e:
+                error = e
+        failed = error is not None
+        if self.world > 1:  # the other ranks must not go on into a barrier rank 0 never reaches
+            flag = torch.tensor(float(failed), device=self.accelerator.device)
+            failed = self.accelerator.reduce(flag, reduction="sum").item() > 0
+        if failed:
+            raise error or RunDirectoryInUse(f"{self.run_dir} is in use by another run (see rank 0's error)")
+        return lock
+
     def _checkpoint_to_resume(self) -> Path | None:
         from omnisat_train.training.checkpoint import find_latest_checkpoint, list_checkpoints
 
@@ -492,7 +516,12 @@ class TrainingRun:
                 if stop is not None:
                     result.status, result.message = "nonfinite", stop
                     break
-                if preempt.should_stop(acc):
+                # Asked before the scheduled eval and checkpoint: a launcher's grace period (accelerate launch:
+                # 5 s before SIGKILL) must go to the final checkpoint, not to an evaluation.
+                preempted = preempt.should_stop(acc)
+                if not preempted and out.applied:
+                    self._scheduled_eval_and_checkpoint()
+                if preempted:
                     result.status = "preempted"
                     result.message = (
                         f"{preempt.signal_name or 'a signal'} at step {self.progress.step}: checkpoint written, "
@@ -521,7 +550,7 @@ class TrainingRun:
         return result
 
     def _after_step(self, out: StepOutput, seconds: float, bar: Any) -> str | None:
-        """Counters, logging, eval, checkpoints after one step attempt; a message when the run must stop."""
+        """Counters and logging after one step attempt; a message when the run must stop."""
         cfg, p = self.cfg, self.progress
         if not out.applied:
             p.nonfinite_streak += 1
@@ -557,11 +586,14 @@ class TrainingRun:
             self.logger.log(metrics, step=p.step)
         if self.on_step is not None:
             self.on_step(StepReport(p.step, out.loss, True, seconds, out.tokens, metrics))
-        if cfg.eval.every_steps and p.step % cfg.eval.every_steps == 0:
-            self._evaluate()
-        if p.step % cfg.checkpoint.every_steps == 0:
-            self._save()
         return None
+
+    def _scheduled_eval_and_checkpoint(self) -> None:
+        cfg, step = self.cfg, self.progress.step
+        if cfg.eval.every_steps and step % cfg.eval.every_steps == 0:
+            self._evaluate()
+        if step % cfg.checkpoint.every_steps == 0:
+            self._save()
 
     # ---- metrics -------------------------------------------------------------------------------------------
     def _flops(self, batch: PackedBatch) -> float:
@@ -717,13 +749,44 @@ class TrainingRun:
                 f"{checkpoint} was trained with action tokenizer {stored}, this run uses "
                 f"{self.vocab.content_hash}"
             )
+        changes = self._check_resume_config(checkpoint)
         self.progress = load_training_state(
             checkpoint, accelerator=self.accelerator, model=self.model, optimizer=self.optimizer,
-            scheduler=self.scheduler,
+            scheduler=self.scheduler, trust_deepspeed_state=self._trusts(checkpoint),
         )  # fmt: skip
+        if changes:
+            apply_optimizer_settings(self.optimizer, self.scheduler, self.cfg.train)
         self.loader.load_state_dict(self.progress.data_state["loader"])
         if self.main:
             log.info("resumed from %s at step %d", checkpoint, self.progress.step)
+
+    def _check_resume_config(self, checkpoint: Path) -> list[Any]:
+        """Refuse setting changes that break an exact resume; log the ones that are applied."""
+        from omnisat_train.training.checkpoint import PRETRAINED_MODEL, RUN_CONFIG, read_json
+        from omnisat_train.training.resume_check import check_resume_config
+
+        saved_path = checkpoint / PRETRAINED_MODEL / RUN_CONFIG
+        if not saved_path.is_file():
+            log.warning(
+                "%s has no %s: resuming without checking for changed settings", checkpoint, RUN_CONFIG
+            )
+            return []
+        changes = check_resume_config(
+            read_json(saved_path), config_to_dict(self.cfg), checkpoint=str(checkpoint)
+        )
+        changes = [c for c in changes if c.key not in ("resume", "resume_from")]
+        if changes and self.main:
+            log.warning(
+                "resuming %s with changed settings (applied): %s", checkpoint, "; ".join(map(str, changes))
+            )
+        self.resume_changes = [str(c) for c in changes]
+        return changes
+
+    def _trusts(self, checkpoint: Path) -> bool:
+        """DeepSpeed engine states load with pickle: trusted when this run directory wrote them (``--resume``),
+        otherwise only with ``checkpoint.trust_foreign_deepspeed_state``."""
+        own = checkpoint.resolve().parent.parent == self.run_dir.resolve()
+        return own or self.cfg.checkpoint.trust_foreign_deepspeed_state
 
     # ---- the end -------------------------------------------------------------------------------------------
     def _summary(self, result: TrainResult) -> dict[str, float]:

@@ -20,6 +20,7 @@ later), writes under ``<run>/wandb``, and resumes the same run from the id store
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import re
@@ -29,6 +30,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+log = logging.getLogger("omnisat_train.metrics")
 
 #: Allowed first components of a metric name (one wandb panel section each).
 METRIC_SECTIONS = ("loss", "acc", "eval", "optim", "perf", "data", "health", "tokenizer", "codebook")
@@ -111,6 +114,25 @@ def codebook_usage_metrics(counts: Mapping[str, Any]) -> dict[str, float]:
         out[check_metric_name(f"codebook/usage/{name}")] = float((c > 0).mean())
         out[f"codebook/perplexity/{name}"] = float(np.exp(-(p * np.log(p)).sum())) if p.size else 0.0
     return out
+
+
+#: wandb refuses histograms with more bins than this (``wandb.Histogram.MAX_LENGTH``).
+WANDB_MAX_BINS = 512
+
+
+def histogram_bins(counts: Any, max_bins: int = WANDB_MAX_BINS) -> tuple[np.ndarray, np.ndarray]:
+    """Per-code use counts as ``(bin_counts, edges)`` with at most ``max_bins`` bins: one bin per code when the
+    codebook fits, else consecutive codes summed into equal-width bins (a 2048-id action vocab -> 512 bins of 4
+    ids), so the dashboard histogram of any vocabulary size is accepted by wandb and its total is unchanged."""
+    c = np.asarray(counts, dtype=np.float64).reshape(-1)
+    if c.size == 0:
+        raise ValueError("histogram_bins: no counts")
+    width = math.ceil(c.size / max_bins)
+    n_bins = math.ceil(c.size / width)
+    padded = np.zeros(n_bins * width)
+    padded[: c.size] = c
+    edges = np.minimum(np.arange(n_bins + 1) * width, c.size).astype(np.float64)
+    return padded.reshape(n_bins, width).sum(1), edges
 
 
 def trajectory_figure(
@@ -198,6 +220,8 @@ class MetricsLogger:
         self.run_id = run_id
         self._run: Any = None
         self._file: Any = None
+        self.wandb_error: str | None = None
+        """Why wandb was switched off mid-run (None while it works)."""
         if not enabled:
             return
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -234,7 +258,7 @@ class MetricsLogger:
         values = {check_metric_name(k): _scalar(k, v) for k, v in metrics.items()}
         self._write(step, {k: (v if math.isfinite(v) else None) for k, v in values.items()})
         if self._run is not None:
-            self._run.log(values, step=step)
+            self._guarded(self._run.log, values, step=step)
 
     def log_figure(self, key: str, figure: Any, step: int) -> Path | None:
         """Save a matplotlib figure as ``media/<key>/<step>.png`` and log it as a wandb image; the JSONL record
@@ -249,7 +273,7 @@ class MetricsLogger:
         if self._run is not None:
             import wandb
 
-            self._run.log({key: wandb.Image(str(path))}, step=step)
+            self._guarded(self._run.log, {key: wandb.Image(str(path))}, step=step)
         return path
 
     def log_run_start(
@@ -272,18 +296,19 @@ class MetricsLogger:
             import wandb
 
             if config:
-                self._run.config.update(dict(config), allow_val_change=True)
+                self._guarded(self._run.config.update, dict(config), allow_val_change=True)
             for name, c in (codebook_counts or {}).items():
-                c = np.asarray(c, dtype=np.float64).reshape(-1)
-                hist = wandb.Histogram(np_histogram=(c, np.arange(c.size + 1)))
-                self._run.log({f"codebook/counts/{name}": hist}, step=step)
+                counts, edges = histogram_bins(c)
+                hist = wandb.Histogram(np_histogram=(counts, edges))
+                if self._run is not None:
+                    self._guarded(self._run.log, {f"codebook/counts/{name}": hist}, step=step)
 
     def finish(self) -> None:
         if self._file is not None:
             self._file.close()
             self._file = None
         if self._run is not None:
-            self._run.finish()
+            self._guarded(self._run.finish)
             self._run = None
 
     def __enter__(self) -> MetricsLogger:
@@ -293,6 +318,22 @@ class MetricsLogger:
         self.finish()
 
     # ---- internals -------------------------------------------------------------------------------------------
+
+    def _guarded(self, call: Any, *args: Any, **kwargs: Any) -> None:
+        """A wandb call that cannot take the run down. wandb talks to a service process; a launcher stopping the
+        process tree (``accelerate launch`` on SIGTERM terminates every descendant) kills it first, and the next
+        call raises ``ConnectionResetError`` -- which would lose the preemption checkpoint. On such an error wandb
+        is switched off for the rest of the run with one warning; ``metrics.jsonl`` keeps every record."""
+        import wandb
+
+        try:
+            call(*args, **kwargs)
+        except (OSError, EOFError, wandb.Error) as e:
+            self.wandb_error = f"{type(e).__name__}: {e}"
+            self._run = None
+            log.warning(
+                "wandb stopped working (%s); metrics go on to %s only", self.wandb_error, self.jsonl_path
+            )
 
     def _write(self, step: int, values: Mapping[str, Any]) -> None:
         record = {"step": int(step), "time": round(time.time(), 3), **values}

@@ -98,7 +98,9 @@ def test_round_trip_resumes_exactly(tmp_path, accelerator):
 
     # Layout.
     assert path == tmp_path / "run" / "checkpoints" / "000003"
-    assert os.readlink(tmp_path / "run" / "checkpoints" / "last") == "000003"
+    assert sorted(p.name for p in path.parent.iterdir()) == [
+        "000003"
+    ]  # no `last` link: the scan is the truth
     pm, ts = path / "pretrained_model", path / "training_state"
     for name in ("config.json", "model.safetensors", "train_config.json", "omnisat_checkpoint.json",
                  "action_vocab.json", "omnisat_tokenizer/tokenizer.json", "norm_stats.json", "README.txt"):  # fmt: skip
@@ -150,18 +152,17 @@ def test_a_failure_mid_write_leaves_the_previous_checkpoint(tmp_path, accelerato
     with pytest.raises(OSError, match="disk full"):
         save(run, accelerator, model, optimizer, scheduler, step=2, extra_files=extra)
 
-    # The partial write is invisible: latest is still step 1, intact, and `last` still points at it.
+    # The partial write is invisible: latest is still step 1, intact.
     assert (run / "checkpoints" / ".tmp-000002").is_dir()
     assert not (run / "checkpoints" / "000002").exists()
     assert list_checkpoints(run) == [first] and find_latest_checkpoint(run) == first
-    assert os.readlink(run / "checkpoints" / "last") == "000001"
     assert (first / "pretrained_model" / "model.safetensors").read_bytes() == first_weights
     monkeypatch.undo()
 
     # The next save cleans the leftovers and commits.
     second = save(run, accelerator, model, optimizer, scheduler, step=2)
-    assert find_latest_checkpoint(run) == second and os.readlink(run / "checkpoints" / "last") == "000002"
-    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000001", "000002", "last"]
+    assert find_latest_checkpoint(run) == second
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000001", "000002"]
 
 
 def test_keep_last_prunes_and_resaving_a_step_replaces_it(tmp_path, accelerator):
@@ -176,7 +177,7 @@ def test_keep_last_prunes_and_resaving_a_step_replaces_it(tmp_path, accelerator)
         json.loads((again / "training_state" / "data_state_rank0.json").read_text())["robosuite"]["offset"]
         == 4
     )
-    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000003", "000004", "last"]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000003", "000004"]
     # A crash between the two renames of a replacement: the old copy was moved aside whole, so the next save
     # puts it back instead of losing the step.
     os.rename(again, run / "checkpoints" / ".replaced-000004")
@@ -218,3 +219,62 @@ def test_sigterm_sets_the_flag_and_handlers_are_restored():
         os.kill(os.getpid(), signal.SIGUSR1)
         assert preempt.signal_name == "SIGUSR1"
     assert ckpt.PREEMPTED_EXIT_CODE == 75
+
+
+CORRUPTIONS = {
+    "truncated": lambda b: b[: len(b) // 2],
+    "garbage": lambda b: b"\x93\x00garbage\xff" * 8,
+    "invalid utf-8": lambda b: b"\xff\xfe\xfa" + b[3:],
+    "empty": lambda b: b"",
+}
+STATE_FILES = ("progress.json", "scheduler_state.json", "optimizer_state.safetensors",
+               "optimizer_param_groups.json", "rng_state_rank0.safetensors", "data_state_rank0.json")  # fmt: skip
+
+
+@pytest.mark.parametrize("how", sorted(CORRUPTIONS))
+@pytest.mark.parametrize("name", [*STATE_FILES, "model.safetensors", "omnisat_checkpoint.json"])
+def test_every_corrupt_checkpoint_file_is_an_error_naming_it(tmp_path, accelerator, name, how):
+    model, optimizer, scheduler = make_run(accelerator, seed=0)
+    path = save(tmp_path / "run", accelerator, model, optimizer, scheduler, step=1)
+    target = path / ("training_state" if name in STATE_FILES else "pretrained_model") / name
+    target.write_bytes(CORRUPTIONS[how](target.read_bytes()))
+    with pytest.raises(ckpt.CheckpointError, match=rf"{target.name}: cannot load it"):
+        if name == "omnisat_checkpoint.json":
+            read_manifest(path)
+        else:
+            load_training_state(path, accelerator=accelerator, model=model, optimizer=optimizer,
+                                scheduler=scheduler)  # fmt: skip
+
+
+def test_a_json_member_without_its_keys_names_the_file(tmp_path, accelerator):
+    model, optimizer, scheduler = make_run(accelerator, seed=0)
+    path = save(tmp_path / "run", accelerator, model, optimizer, scheduler, step=1)
+    for name in ("progress.json", "optimizer_param_groups.json"):
+        f = path / "training_state" / name
+        good = f.read_text()
+        f.write_text(json.dumps({"unrelated": 1}))
+        with pytest.raises(ckpt.CheckpointError, match=rf"{name}: cannot load it"):
+            load_training_state(path, accelerator=accelerator, model=model, optimizer=optimizer)
+        f.write_text(good)
+
+
+def test_the_newest_checkpoint_is_found_by_scan_and_an_old_last_link_goes(tmp_path, accelerator):
+    """No second commit point: a kill after the rename can leave nothing behind. A `last` link of an older
+    version (possibly one checkpoint behind) is removed by the next save, never followed."""
+    model, optimizer, scheduler = make_run(accelerator, seed=0)
+    run = tmp_path / "run"
+    save(run, accelerator, model, optimizer, scheduler, step=1)
+    os.symlink("000001", run / "checkpoints" / "last")
+    second = save(run, accelerator, model, optimizer, scheduler, step=2)
+    assert find_latest_checkpoint(run) == second
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000001", "000002"]
+
+
+def test_a_deepspeed_state_is_only_unpickled_when_trusted(tmp_path, accelerator, monkeypatch):
+    model, optimizer, scheduler = make_run(accelerator, seed=0)
+    path = save(tmp_path / "run", accelerator, model, optimizer, scheduler, step=1)
+    monkeypatch.setattr(ckpt, "_is_deepspeed_engine", lambda acc, m: True)
+    with pytest.raises(
+        ckpt.CheckpointError, match=r"torch.load.weights_only=False.*trust_foreign_deepspeed_state"
+    ):
+        load_training_state(path, accelerator=accelerator, model=model, trust_deepspeed_state=False)

@@ -17,7 +17,6 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from omnisat_train.smoke import build_smoke_shards
 from omnisat_train.training import loop
 from omnisat_train.training.checkpoint import read_manifest
 from omnisat_train.training.config import parse_cli
@@ -25,14 +24,6 @@ from omnisat_train.training.metrics import read_metrics_jsonl
 
 ROOT = Path(__file__).resolve().parents[2]
 STEPS = 4
-
-
-@pytest.fixture(scope="session")
-def smoke_dir(tmp_path_factory) -> Path:
-    """The smoke build (tokenizers + shards), shared by every training test file of the session."""
-    root = tmp_path_factory.getbasetemp() / "omnisat_smoke"
-    build_smoke_shards(root)
-    return root
 
 
 def smoke_cfg(smoke_dir: Path, out: Path, *args: str):

@@ -11,6 +11,7 @@ from omnisat_train.training.metrics import (
     MetricsLogger,
     check_metric_name,
     codebook_usage_metrics,
+    histogram_bins,
     per_embodiment,
     perf_metrics,
     read_metrics_jsonl,
@@ -151,3 +152,40 @@ def test_perf_and_codebook_metrics_by_hand():
     assert cb == {"codebook/usage/rot": 0.5, "codebook/perplexity/rot": pytest.approx(2.0)}
     assert math.isclose(codebook_usage_metrics({"u": np.ones(256)})["codebook/perplexity/u"], 256)
     json.dumps(cb)
+
+
+@pytest.mark.parametrize("n", [1, 7, 512, 513, 2048, 184_622])
+def test_codebook_histograms_of_any_vocab_size_fit_wandb(n):
+    counts = np.arange(n, dtype=np.float64) % 5
+    bins, edges = histogram_bins(counts)
+    assert len(bins) <= 512 and len(edges) == len(bins) + 1
+    assert bins.sum() == counts.sum() and edges[0] == 0 and edges[-1] == n and np.all(np.diff(edges) > 0)
+    if n <= 512:
+        assert np.array_equal(bins, counts)  # one bin per code while it fits
+
+
+def test_run_start_logs_a_2048_code_histogram_offline(tmp_path, wandb_env):
+    """wandb refuses histograms of more than 512 bins: the default OmniSAT vocab (2048) crashed run start."""
+    with MetricsLogger(tmp_path, mode="offline") as logger:
+        logger.log_run_start(codebook_counts={"action/robot": np.ones(2048), "action/human": np.ones(513)})
+        assert logger.wandb_error is None
+    record = read_metrics_jsonl(tmp_path / "metrics.jsonl")[0]
+    assert record["codebook/usage/action/robot"] == 1.0
+
+
+def test_a_dead_wandb_service_does_not_stop_the_run(tmp_path, wandb_env):
+    """What accelerate launch does on SIGTERM: the wandb service dies first; logging must go on (JSONL)."""
+    with MetricsLogger(tmp_path, mode="offline") as logger:
+        logger.log({"loss/total": 1.0}, step=1)
+
+        def dead(*args, **kwargs):
+            raise ConnectionResetError(104, "Connection reset by peer")
+
+        run, real_log = logger._run, logger._run.log
+        run.log = dead
+        logger.log({"loss/total": 0.5}, step=2)  # no exception
+        assert "ConnectionResetError" in logger.wandb_error and logger._run is None
+        logger.log({"loss/total": 0.25}, step=3)
+        run.log = real_log
+        run.finish()
+    assert [r["loss/total"] for r in read_metrics_jsonl(tmp_path / "metrics.jsonl")] == [1.0, 0.5, 0.25]
