@@ -23,6 +23,12 @@ Each micro-batch's loss is its own weighted CE sum divided by the *global* count
 Cross-entropy is computed from the final hidden states, only at target positions, ``chunk_size`` positions at a
 time with the logits recomputed in backward: the ``[L, vocab]`` fp32 logits of the whole sequence (4.7 GB for
 6.4k tokens at Emu3's 184k vocab) never exist.
+
+With several data-parallel ranks ``vla_loss`` is a collective (like the counts' all-reduce): ranks hold different
+numbers of target positions, but under ZeRO-3 (or FSDP) every call of the output head all-gathers its partitioned
+weight, in forward and again in the backward recompute. So every rank runs as many head calls as the rank with the
+most chunks, padding with empty chunks (zero positions: nothing added to the loss, no logits made); otherwise the
+ranks' gathers pair up wrongly and gloo/NCCL fail or hang.
 """
 
 from __future__ import annotations
@@ -178,6 +184,15 @@ def final_hidden_states(model: nn.Module, batch: PackedBatch) -> torch.Tensor:
     return out.hidden_states[-1]
 
 
+def _chunks_on_every_rank(n_chunks: int, device: torch.device, group: dist.ProcessGroup | None) -> int:
+    """The most CE chunks any rank of ``group`` has in this micro-batch (``n_chunks`` without a process group)."""
+    if not (dist.is_available() and dist.is_initialized() and dist.get_world_size(group) > 1):
+        return n_chunks
+    t = torch.tensor([n_chunks], device=device if dist.get_backend(group) == "nccl" else "cpu")
+    dist.all_reduce(t, op=dist.ReduceOp.MAX, group=group)
+    return int(t)
+
+
 def _chunk_ce(head: nn.Module, h: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     logits = head(h).float()
     return F.cross_entropy(logits, t, reduction="none"), logits.argmax(-1)
@@ -190,8 +205,13 @@ def vla_loss(
     config: LossConfig | None = None,
     *,
     grad_divisor: int = 1,
+    group: dist.ProcessGroup | None = None,
 ) -> LossOutput:
-    """Forward one packed micro-batch and return its exact share of the step loss (see the module docstring)."""
+    """Forward one packed micro-batch and return its exact share of the step loss (see the module docstring).
+
+    With an initialized process group of several ranks this is a collective over ``group`` (default: the world,
+    the data-parallel group of DDP / ZeRO): call it on every rank, the same number of times.
+    """
     config = config or LossConfig()
     num_emb = step_counts.counts.shape[1]
     weights = step_counts.weights(config).flatten()
@@ -202,8 +222,9 @@ def vla_loss(
     sel = sel.to(hidden.device)
     h = hidden[:, :-1][sel]  # [N, H]: position i predicts the label at i + 1
     targets = batch.labels[:, 1:].to(hidden.device)[sel]
-    group = (kind.to(hidden.device) * num_emb + emb.to(hidden.device))[sel]
-    w = weights.to(hidden.device)[group].float()
+    # The (kind, embodiment) cell of each target.
+    slot = (kind.to(hidden.device) * num_emb + emb.to(hidden.device))[sel]
+    w = weights.to(hidden.device)[slot].float()
     if (targets < 0).any():
         raise ValueError("a vis/act target position has label -100; the masks and labels disagree")
 
@@ -212,18 +233,21 @@ def vla_loss(
     # Keeps the head and the hidden states in the graph even without targets (DDP expects every parameter).
     total = head(hidden.reshape(-1, hidden.shape[-1])[:1]).sum() * 0.0
     recompute = config.recompute_logits and torch.is_grad_enabled()
-    for c in range(0, len(h), config.chunk_size):
-        hc, tc = h[c : c + config.chunk_size], targets[c : c + config.chunk_size]
+    size = config.chunk_size
+    # Same number of head calls on every rank (module docstring); the chunks past this rank's targets are empty.
+    n_chunks = _chunks_on_every_rank(-(-len(h) // size), hidden.device, group)
+    for c in range(0, n_chunks * size, size):
+        hc, tc = h[c : c + size], targets[c : c + size]
         if recompute:
             ce, pred = checkpoint(_chunk_ce, head, hc, tc, use_reentrant=False)
         else:
             ce, pred = _chunk_ce(head, hc, tc)
-        gc = group[c : c + config.chunk_size]
-        total = total + (w[c : c + config.chunk_size] * ce).sum()
-        ce_sum.index_add_(0, gc, ce.detach().double())
-        correct.index_add_(0, gc, (pred == tc).long())
+        sc = slot[c : c + size]
+        total = total + (w[c : c + size] * ce).sum()
+        ce_sum.index_add_(0, sc, ce.detach().double())
+        correct.index_add_(0, sc, (pred == tc).long())
 
-    count = torch.bincount(group, minlength=2 * num_emb).view(2, num_emb).cpu()
+    count = torch.bincount(slot, minlength=2 * num_emb).view(2, num_emb).cpu()
     if (count > step_counts.counts).any():
         raise ValueError(
             "step_counts do not include this micro-batch (count them over all of the step's batches)"

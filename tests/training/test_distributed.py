@@ -2,7 +2,9 @@
 
 - DDP: one optimizer step of the real ``train_step`` on 2 ranks gives the loss and gradients of 1 rank with twice
   the micro-batch (the step-global loss normalization makes the split over ranks and micro-batches invisible);
-- DeepSpeed ZeRO-2 and ZeRO-3 with bf16: the recipe's ``train`` runs 2 steps, evaluates and checkpoints.
+- DeepSpeed ZeRO-2 and ZeRO-3 with bf16: the recipe's ``train`` runs 2 steps, evaluates and checkpoints;
+- ZeRO-3 at the recipe's own micro-batch (ranks with different numbers of loss chunks) trains 10 steps with the
+  loss trace of ZeRO-2.
 
 Every worker asserts the world size it really got: ``accelerate launch --cpu --num_processes 2`` silently starts
 one process, so a test that did not check could pass on a single process. This file is also the worker script
@@ -23,10 +25,10 @@ ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 300  # imports + (first time) DeepSpeed's ~30 s shm-op JIT build + a few steps, per launch
 
 
-def cfg_args(smoke: str, out: str, *extra: str) -> list[str]:
+def cfg_args(smoke: str, out: str, *extra: str, seq_len: int = 512) -> list[str]:
     return [
         "--output_dir", out, "--data.shard_dir", smoke, "--eval.holdout_episodes", "1", "--eval.every_steps", "0",
-        "--logging.every_steps", "1", "--logging.wandb_mode", "offline", "--data.seq_len", "512", *extra,
+        "--logging.every_steps", "1", "--logging.wandb_mode", "offline", "--data.seq_len", str(seq_len), *extra,
     ]  # fmt: skip
 
 
@@ -66,7 +68,7 @@ def one_step(run, micro_rows):
 # ------------------------------------------------------------------------------------------------- the worker
 
 
-def _worker(mode: str, out: str, smoke: str) -> None:
+def _worker(mode: str, out: str, smoke: str, *overrides: str) -> None:
     import torch
 
     from omnisat_train.training.config import parse_cli
@@ -90,6 +92,31 @@ def _worker(mode: str, out: str, smoke: str) -> None:
             save_file(
                 {k: v.contiguous() for k, v in grads.items()}, os.path.join(out, "grads_world2.safetensors")
             )
+    elif mode.endswith("_trace"):  # the cpu_smoke recipe's batch shape: micro-batches of 4 rows of 640 tokens
+        from omnisat_train.training.config import get_config
+        from omnisat_train.training.loop import TrainingRun
+
+        recipe = get_config("cpu_smoke")
+        stage = {"zero2_trace": "2", "zero3_trace": "3"}[mode]
+        cfg = parse_cli(cfg_args(
+            smoke, out, "--distributed.deepspeed_config", str(ROOT / "launch" / f"ds_zero{stage}.json"),
+            "--train.mixed_precision", "bf16", "--train.max_steps", "10", "--distributed.expected_world_size", "2",
+            *overrides, seq_len=recipe.data.seq_len,
+        ))  # fmt: skip
+        assert cfg.train.micro_batch_size == recipe.train.micro_batch_size > 1
+        # Positions of every output-head call, per step: the chunked CE's calls show which ranks had more chunks.
+        calls: list[int] = []
+        report["head_calls"] = []
+
+        def end_of_step(_) -> None:
+            report["head_calls"].append(calls[:])
+            calls.clear()
+
+        run = TrainingRun(cfg, on_step=end_of_step)  # train() without its clean-up: this process ends here
+        head = run.accelerator.unwrap_model(run.model).get_output_embeddings()
+        head.register_forward_pre_hook(lambda m, args: calls.append(args[0].shape[:-1].numel()))
+        result = run.run()
+        report.update(status=result.status, losses=result.losses, micro_batch_size=cfg.train.micro_batch_size)
     else:
         stage = {"zero2": "2", "zero3": "3"}[mode]
         cfg = parse_cli(cfg_args(
@@ -130,13 +157,13 @@ def smoke_dir(tmp_path_factory) -> Path:
     return root
 
 
-def torchrun(mode: str, out: Path, smoke: Path) -> list[dict]:
+def torchrun(mode: str, out: Path, smoke: Path, *overrides: str) -> list[dict]:
     env = {**os.environ, "DS_ACCELERATOR": "cpu", "WANDB_MODE": "offline", "WANDB_SILENT": "true",
            "OMP_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false"}  # fmt: skip
     for var in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT", "ACCELERATE_USE_CPU"):
         env.pop(var, None)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           str(Path(__file__)), mode, str(out), str(smoke)]  # fmt: skip
+           str(Path(__file__)), mode, str(out), str(smoke), *overrides]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True,
                           timeout=TIMEOUT_S)  # fmt: skip
     assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-6000:])
@@ -227,5 +254,46 @@ def test_two_rank_deepspeed_bf16_smoke(smoke_dir, tmp_path, mode):
     assert {str(w.dtype) for w in weights.values()} == {"torch.bfloat16"}
 
 
+@pytest.mark.slow
+def test_zero3_trains_the_recipe_micro_batch_with_the_loss_trace_of_zero2(smoke_dir, tmp_path):
+    """ZeRO-3 all-gathers the output head at every call; the chunked CE calls it once per chunk of a rank's targets,
+    and ranks hold different numbers of targets. Every rank must still make the same calls (gloo's "collective
+    mismatch" at step 1 otherwise), and the loss must not change for it."""
+    import torch
+    from transformers import AutoTokenizer
+
+    from omnisat_train.training.config import get_config
+    from omnisat_train.training.loop import build_model
+
+    # Both runs start from one saved random model: built under ZeRO-3's zero.Init, the recipe's random model gets
+    # other random draws than without it (same seed, different weights, 0.0024 apart in the step-1 loss).
+    torch.manual_seed(0)
+    text_tokenizer = AutoTokenizer.from_pretrained(smoke_dir / "text_tokenizer")
+    build_model(get_config("cpu_smoke").model, text_tokenizer).save_pretrained(tmp_path / "emu3-tiny")
+    runs = {}
+    for mode in ("zero2_trace", "zero3_trace"):
+        (tmp_path / mode).mkdir()
+        runs[mode] = torchrun(mode, tmp_path / mode, smoke_dir, "--model.path", str(tmp_path / "emu3-tiny"))
+    z2, z3 = runs["zero2_trace"], runs["zero3_trace"]
+    for r in z2 + z3:
+        assert r["status"] == "completed" and len(r["losses"]) == 10 and r["micro_batch_size"] == 4
+    assert z3[0]["losses"] == z3[1]["losses"] and z2[0]["losses"] == z2[1]["losses"]
+
+    # Both ranks called (and so gathered) the head equally often in every step: the model's own call, the one that
+    # keeps the head in the graph, and each CE chunk in forward and in the backward recompute ...
+    calls = [[len(step) for step in r["head_calls"]] for r in z3]
+    assert calls[0] == calls[1] and len(calls[0]) == 10, calls
+    # ... although in some steps one rank had fewer chunks of targets and made up for them with empty chunks (the
+    # only calls with 0 positions): the case that crashed.
+    empty = [[step.count(0) for step in r["head_calls"]] for r in z3]
+    assert any(a != b for a, b in zip(*empty)), empty
+
+    # Same weights and data, bf16 compute, fp32 master weights and gradient reduction in both: the same loss trace
+    # up to summation order. The bound is a quarter of bf16's resolution (2^-8 relative); measured 4.5e-5 (max
+    # |diff| 3.6e-4 at losses 7.8-9.1). An empty chunk that changed the loss, or a head gradient lost, is far out.
+    assert z3[0]["losses"] == pytest.approx(z2[0]["losses"], rel=1e-3), (z2[0]["losses"], z3[0]["losses"])
+    assert z3[0]["losses"][-1] < z3[0]["losses"][0] - 0.5  # and it trains
+
+
 if __name__ == "__main__":
-    _worker(*sys.argv[1:4])
+    _worker(*sys.argv[1:])
