@@ -9,7 +9,7 @@
 (Run it as a module from the repo root: run as a script, this folder comes first on the import path and
 ``benchmarks/tokenizers.py`` would shadow the Hugging Face ``tokenizers`` package.)
 
-What is compared. Every tokenizer goes through :func:`omnisat_train.training.loop.train` (the loop of
+What is compared. Every tokenizer goes through :func:`omnisat_train.training.trainer.train` (the loop of
 ``recipes/emu3_finetune.py``, not a copy) with one resolved recipe that differs only in ``run_name``: same model
 sizes and seed, same data (the bundled real episodes of ``data/smoke``: Bridge WidowX with camera frames as
 ``robot``, MediaPipe hand keypoints as ``human``, mixed 4:1), same held-back episodes (the loop's own
@@ -65,8 +65,8 @@ from omnisat_train.training.config import (
     RecipeConfig,
     TrainConfig,
     config_to_dict,
-    get_config,
 )
+from omnisat_train.training.registry import get_config
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TOKENIZERS = ("omnisat", "fast", "beast", "binning")
@@ -356,15 +356,15 @@ def _load_average() -> list[float] | None:
 
 def run_tokenizer(name: str, tok: Any, cfg: RecipeConfig, bench: BenchConfig) -> dict[str, Any]:
     """Train ``cfg`` with ``tok`` through the loop; per-step losses/times and the loop's evaluations."""
-    from omnisat_train.training.loop import StepReport, train
     from omnisat_train.training.metrics import read_metrics_jsonl
+    from omnisat_train.training.trainer import StepResult, train
 
     if cfg.run_dir.exists():
         shutil.rmtree(cfg.run_dir)  # the benchmark owns its work dir; a rerun starts fresh
     steps: list[dict[str, float]] = []
     clock = {"train_s": 0.0}
 
-    def on_step(r: StepReport) -> None:
+    def on_step(r: StepResult) -> None:
         clock["train_s"] += r.seconds  # training time only: evaluations run after this callback
         if r.applied:
             steps.append({"step": r.step, "loss": r.loss, "seconds": r.seconds, "tokens": r.tokens,
@@ -420,12 +420,12 @@ def interleaved_timing(
     tokenizers: dict[str, Any], bench: BenchConfig, work_dir: Path, smoke_dir: Path | None
 ) -> dict[str, Any]:
     """Step times measured round-robin: every tokenizer's run is set up with the loop's own
-    :class:`~omnisat_train.training.loop.TrainingRun` (same recipe, its own shards), then each round drives one
-    :func:`~omnisat_train.training.loop.train_step` per tokenizer, in a rotating order. On a shared machine whose
+    :class:`~omnisat_train.training.trainer.Trainer` (same recipe, its own shards), then each round drives one
+    :meth:`~omnisat_train.training.trainer.Trainer.step` per tokenizer, in a rotating order. On a shared machine whose
     load drifts over a sequential benchmark, this is the like-for-like step-time comparison."""
     from accelerate.state import AcceleratorState, GradientState
 
-    from omnisat_train.training.loop import TrainingRun, train_step
+    from omnisat_train.training.trainer import Trainer
 
     runs: dict[str, tuple[Any, Any]] = {}
     times: dict[str, list[float]] = {n: [] for n in tokenizers}
@@ -434,7 +434,7 @@ def interleaved_timing(
             cfg = recipe(bench, work_dir, run_name=f"{name}_timing", smoke_dir=smoke_dir)
             if cfg.run_dir.exists():
                 shutil.rmtree(cfg.run_dir)
-            run = TrainingRun(cfg, action_tokenizer=tok)
+            run = Trainer(cfg, action_tokenizer=tok)
             run.model.train()
             runs[name] = (run, iter(run.loader))
         names = list(runs)
@@ -446,12 +446,11 @@ def interleaved_timing(
                 micro = [
                     next(batches) for _ in range(run.ga)
                 ]  # data loading counts, as in the loop's step time
-                train_step(
-                    run.model, run.optimizer, run.scheduler, run.accelerator, micro, embodiments=run.embodiments,
-                    loss_config=run.loss_config, clip_grad_norm=run.cfg.train.clip_grad_norm,
-                )  # fmt: skip
+                run.step(micro)
                 times[name].append(time.perf_counter() - t0)
     finally:
+        for run, _ in runs.values():
+            run.lock.release()
         AcceleratorState._reset_state(reset_partial_state=True)
         GradientState._reset_state()
     skip = min(bench.timing_warmup, max(0, bench.timing_rounds - 1))
@@ -661,8 +660,12 @@ def markdown(result: dict[str, Any]) -> str:
         f"{result.get('interleaved_timing', {}).get('rounds', 0)} round-robin rounds of one loop step per "
         "tokenizer (same load for all: the like-for-like ratio). MAE in original units (m / rad / gripper for robot, ≈ m for human) on the "
         "held-back episodes via generation + relaxed decode"
-        + (" (structured: packets generated under each tokenizer's packet grammar, so every packet decodes strictly "
-           "and `invalid` is 0 by construction)" if result["bench"].get("structured") else "")
+        + (
+            " (structured: packets generated under each tokenizer's packet grammar, so every packet decodes strictly "
+            "and `invalid` is 0 by construction)"
+            if result["bench"].get("structured")
+            else ""
+        )
         + f"; `target` = {result['bench']['mae_target_fraction']} x the constant predictor's MAE.",
         "",
         "## Tokens and time",
@@ -976,7 +979,9 @@ def _run(args: argparse.Namespace, p: argparse.ArgumentParser) -> int:
         bench = dataclasses.replace(bench, timing_rounds=args.timing_rounds)
     if args.structured:
         bench = dataclasses.replace(bench, structured=True)
-    stem = ("ar_efficiency" if mode == "full" else f"ar_efficiency_{mode}") + ("_structured" if args.structured else "")
+    stem = ("ar_efficiency" if mode == "full" else f"ar_efficiency_{mode}") + (
+        "_structured" if args.structured else ""
+    )
     work_dir = args.work_dir / (mode + ("_structured" if args.structured else ""))
     result = run_benchmark(bench, out_dir=args.out, work_dir=work_dir, stem=stem, smoke_dir=args.smoke_dir)
     print(markdown(result))

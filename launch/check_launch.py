@@ -12,8 +12,8 @@ import json
 import torch
 from transformers import Emu3ForCausalLM, Emu3TextConfig
 
-from omnisat_train.training.config import get_config, parse_cli
 from omnisat_train.training.distributed import build_accelerator, launch_report
+from omnisat_train.training.registry import get_config, parse_cli
 
 cfg = parse_cli()
 accelerator = build_accelerator(cfg)

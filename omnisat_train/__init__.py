@@ -42,11 +42,11 @@ _EXPORTS = {
     "vla_loss": "omnisat_train.loss",
     "predict_actions": "omnisat_train.generation",
     # training
-    "train": "omnisat_train.training.loop",
-    "TrainingRun": "omnisat_train.training.loop",
+    "train": "omnisat_train.training.trainer",
+    "Trainer": "omnisat_train.training.trainer",
     "RecipeConfig": "omnisat_train.training.config",
-    "get_config": "omnisat_train.training.config",
-    "parse_cli": "omnisat_train.training.config",
+    "get_config": "omnisat_train.training.registry",
+    "parse_cli": "omnisat_train.training.registry",
     # data
     "TokenizedEpisode": "omnisat_train.records",
     "load_mixture": "omnisat_train.mixing",

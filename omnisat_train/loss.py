@@ -37,6 +37,7 @@ import inspect
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from functools import cache
+from typing import Any
 
 import torch
 import torch.distributed as dist
@@ -61,12 +62,21 @@ class LossConfig:
     """Target positions per cross-entropy chunk: bounds the live fp32 logits to ``chunk_size × vocab``."""
     recompute_logits: bool = True
     """Recompute each chunk's logits in backward instead of keeping them (activation checkpointing of the head)."""
+    vision_loss_off: tuple[str, ...] = ()
+    """Embodiments whose visual tokens are context only, never targets (the sample builder reads it, see
+    :meth:`sample_targets`); every other embodiment has L_vis."""
 
     def __post_init__(self) -> None:
         if self.lambda_vis < 0 or self.lambda_act < 0 or self.lambda_vis + self.lambda_act == 0:
             raise ValueError(f"LossConfig: bad weights λ_vis={self.lambda_vis}, λ_act={self.lambda_act}")
         if self.chunk_size < 1:
             raise ValueError(f"LossConfig.chunk_size must be >= 1, got {self.chunk_size}")
+
+    def sample_targets(self) -> dict[str, Any]:
+        """``SampleConfig.targets``: the embodiments whose vision loss is switched off."""
+        from omnisat_train.sequence import Targets
+
+        return {embodiment: Targets(vision=False) for embodiment in self.vision_loss_off}
 
 
 def _shifted_targets(batch: PackedBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

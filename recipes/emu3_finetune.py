@@ -17,9 +17,9 @@ import logging
 import sys
 
 from omnisat_train.training.checkpoint import PREEMPTED_EXIT_CODE
-from omnisat_train.training.config import parse_cli
 from omnisat_train.training.launcher import report_exit_status
-from omnisat_train.training.loop import train
+from omnisat_train.training.trainer import train
+from omnisat_train.training.registry import parse_cli
 
 
 def main() -> int:

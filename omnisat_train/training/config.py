@@ -1,11 +1,8 @@
-"""The recipe config: frozen dataclasses (a docstring under each field), a named registry, CLI overrides, json.
+"""The recipe config tree: frozen dataclasses with a docstring under each field, and its json form.
 
-    python recipes/emu3_finetune.py --config emu3_8b --train.lr 1e-4 --resume
-
-``--config NAME`` picks a registered recipe (default ``cpu_smoke``); every other ``--section.field VALUE`` (or
-``--section.field=VALUE``) replaces one field, converted to the field's type; a bare ``--flag`` sets a bool field to
-True. ``--help`` lists every field with its type, default and docstring. The resolved config is dumped as json
-into every run and checkpoint and loads back to an equal object.
+Every run and checkpoint holds the resolved config as ``train_config.json``; it loads back to an equal object
+(:func:`load_config_json`, strict: unknown keys and wrong types are errors). The named recipes and the command line
+that overrides fields (tyro) are in :mod:`omnisat_train.training.registry`.
 
 Units: batch sizes count *packed rows* of ``data.seq_len`` tokens (one row holds one or more samples), learning
 rates are per optimizer step, ``*_steps`` count optimizer steps (not micro-batches).
@@ -14,17 +11,16 @@ rates are per optimizer step, ``*_steps`` count optimizer steps (not micro-batch
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 import math
 import os
-import sys
-from collections.abc import Sequence
+import types
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from omnisat_train.training.dataclass_cli import apply_overrides, coerce, describe_fields, parse_args
+from omnisat_train.loss import LossConfig
 
 
 def _check(ok: bool, message: str) -> None:
@@ -92,15 +88,11 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class ActionTokenizerConfig:
-    """The OmniSAT action tokenizer: a saved one, or fitted at the start of the run."""
+    """The action tokenizer the shards were made with."""
 
     path: str | None = None
-    """Directory of a saved OmniSAT tokenizer (``save_pretrained``). None fits one on the training mixture
-    before training, with the preset below."""
-    preset: str = "default"
-    """OmniSAT preset (``omnisat_train.tokenizer.config.PRESETS``) used when fitting on the fly."""
-    fit_steps: int | None = None
-    """Fitting steps when fitting on the fly; None keeps the preset's."""
+    """Directory of a saved action tokenizer (``save_pretrained``: OmniSAT or a baseline). None: the smoke build's
+    (``data.build_smoke_data``); a pretokenized dataset needs it set."""
 
 
 @dataclass(frozen=True)
@@ -236,46 +228,6 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
-class LossConfig:
-    """The loss: ``L = λ_act·L_act + λ_vis·L_vis``, each a mean over embodiments of per-embodiment token means
-    (``omnisat_train.loss.vla_loss``). :meth:`core` and :meth:`sample_targets` hand it to the plugin core."""
-
-    lambda_act: float = 1.0
-    """Weight of the action-token loss."""
-    lambda_vis: float = 0.3
-    """Weight of the visual-token (world-model) loss."""
-    vision_loss_off: tuple[str, ...] = ()
-    """Embodiments whose visual tokens are context only, never targets; every other embodiment has L_vis."""
-    chunk_size: int = 2048
-    """Target positions per cross-entropy chunk: bounds the live fp32 logits to chunk_size × vocab (1.5 GB at
-    Emu3's 184k vocabulary), instead of 6 GB for a full 8k row."""
-    recompute_logits: bool = True
-    """Recompute each chunk's logits in backward instead of keeping them."""
-
-    def __post_init__(self) -> None:
-        _check(self.lambda_act >= 0 and self.lambda_vis >= 0, "loss weights must be >= 0")
-        _check(self.lambda_act + self.lambda_vis > 0, "loss.lambda_act and loss.lambda_vis are both 0")
-        _check(self.chunk_size >= 1, "loss.chunk_size must be >= 1")
-
-    def core(self) -> Any:
-        """The plugin core's ``omnisat_train.loss.LossConfig``."""
-        from omnisat_train.loss import LossConfig as CoreLossConfig
-
-        return CoreLossConfig(
-            lambda_vis=self.lambda_vis,
-            lambda_act=self.lambda_act,
-            chunk_size=self.chunk_size,
-            recompute_logits=self.recompute_logits,
-        )
-
-    def sample_targets(self) -> dict[str, Any]:
-        """``SampleConfig.targets``: the embodiments whose vision loss is switched off."""
-        from omnisat_train.sequence import Targets
-
-        return {embodiment: Targets(vision=False) for embodiment in self.vision_loss_off}
-
-
-@dataclass(frozen=True)
 class EvalConfig:
     """Held-back episodes, decoded and compared in original units."""
 
@@ -357,13 +309,13 @@ class RecipeConfig:
     model: ModelConfig = ModelConfig()
     """The decoder."""
     action_tokenizer: ActionTokenizerConfig = ActionTokenizerConfig()
-    """The OmniSAT tokenizer."""
+    """The action tokenizer."""
     data: DataConfig = DataConfig()
     """Data mixture and packing length."""
     train: TrainConfig = TrainConfig()
     """Optimizer, schedule, batch arithmetic."""
-    loss: LossConfig = LossConfig()
-    """Per-type loss weights."""
+    loss: LossConfig = LossConfig()  # noqa: RUF009 (frozen: a shared default instance is safe)
+    """Per-type loss weights and the cross-entropy memory knobs (the plugin core's own config)."""
     eval: EvalConfig = EvalConfig()
     """Evaluation on held-back episodes."""
     checkpoint: CheckpointConfig = CheckpointConfig()
@@ -402,89 +354,6 @@ class RecipeConfig:
 
 
 # --------------------------------------------------------------------------------------------------------------
-# The registry. Add a recipe with `_register(RecipeConfig(name=..., ...))`; names are unique.
-
-CONFIGS: dict[str, RecipeConfig] = {}
-
-
-def _register(cfg: RecipeConfig) -> RecipeConfig:
-    if cfg.name in CONFIGS:
-        raise ValueError(f"recipe config {cfg.name!r} is registered twice")
-    CONFIGS[cfg.name] = cfg
-    return cfg
-
-
-def get_config(name: str) -> RecipeConfig:
-    """The registered recipe ``name``; an unknown name is an error that suggests the closest one."""
-    if name not in CONFIGS:
-        close = difflib.get_close_matches(name, list(CONFIGS), n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise KeyError(f"unknown recipe config {name!r}{hint} known: {sorted(CONFIGS)}")
-    return CONFIGS[name]
-
-
-_register(
-    RecipeConfig(
-        name="cpu_smoke",
-        # A ~1 M-parameter random Emu3 on the bundled real data: minutes on 2 CPU cores, loss visibly falling.
-        model=ModelConfig(
-            vocab_size=2048,
-            hidden_size=128,
-            intermediate_size=256,
-            num_hidden_layers=2,
-            num_attention_heads=4,
-            num_key_value_heads=2,
-            max_position_embeddings=1024,
-            dtype="float32",
-        ),
-        action_tokenizer=ActionTokenizerConfig(preset="tiny"),
-        data=DataConfig(
-            mixture="cpu_smoke",
-            shard_dir="runs/cpu_smoke_shards",
-            # A Bridge episode (2 frames) is one ~615-token sample and a hand episode 325-484: rows of 640 pack
-            # 0.91 full on the smoke mixture, rows of 512 only 0.63 (one 310-token window per row).
-            seq_len=640,
-            build_smoke_data=True,
-            num_workers=0,
-        ),
-        # bf16 autocast is slower than fp32 on CPU (measured in ../shared/notes/stack-on-cpu.md).
-        train=TrainConfig(
-            lr=1e-3,
-            global_batch_size=8,
-            micro_batch_size=4,
-            mixed_precision="no",
-            max_steps=40,
-            warmup_steps=4,
-            seed=0,
-        ),
-        eval=EvalConfig(every_steps=20, holdout_episodes=2),
-        checkpoint=CheckpointConfig(every_steps=20, keep_last=2),
-        logging=LoggingConfig(every_steps=5),
-    )
-)
-
-_register(
-    RecipeConfig(
-        name="emu3_8b",
-        # The paper's fine-tune: AdamW 5e-5, 256 rows per step, cosine with one warmup epoch, 10 epochs,
-        # λ_vis 0.3, robot:human 4:1. Launch with launch/accelerate_8gpu_zero2.yaml (or zero3 / multinode).
-        model=ModelConfig(
-            path="models/Emu3-Base-hf",
-            dtype="bfloat16",
-            attn_implementation="flash_attention_2",
-            # 8k rows without it need ~53 GB of activations per GPU (launch/README.md).
-            gradient_checkpointing=True,
-        ),
-        data=DataConfig(mixture="robot_human_4to1", seq_len=8192),
-        train=TrainConfig(lr=5e-5, global_batch_size=256, micro_batch_size=1, mixed_precision="bf16"),
-        loss=LossConfig(lambda_act=1.0, lambda_vis=0.3),
-        eval=EvalConfig(every_steps=1000, holdout_episodes=16),
-        checkpoint=CheckpointConfig(every_steps=1000, keep_last=3),
-    )
-)
-
-
-# --------------------------------------------------------------------------------------------------------------
 # Serialization: a plain json-able dict (tuples become lists) and back, strictly typed.
 
 
@@ -495,16 +364,15 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
 
 def config_from_dict(data: dict[str, Any], cls: type = RecipeConfig) -> Any:
     """Rebuild a config from :func:`config_to_dict` output; unknown keys and wrong types are errors."""
-    return coerce(data, cls, where=cls.__name__)
+    return _from_json(data, cls, cls.__name__)
 
 
 def save_config_json(cfg: RecipeConfig, path: str | os.PathLike) -> Path:
     """Write the resolved config atomically (temp file + rename)."""
+    from omnisat_train.atomic import atomic_write_text
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(config_to_dict(cfg), indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(config_to_dict(cfg), indent=2, sort_keys=True) + "\n")
     return path
 
 
@@ -512,29 +380,36 @@ def load_config_json(path: str | os.PathLike) -> RecipeConfig:
     return config_from_dict(json.loads(Path(path).read_text()))
 
 
-# --------------------------------------------------------------------------------------------------------------
-# The command line.
-
-
-def parse_cli(argv: Sequence[str] | None = None, *, default: str = "cpu_smoke") -> RecipeConfig:
-    """``[--config NAME] [--section.field VALUE ...]`` -> the validated :class:`RecipeConfig`.
-
-    Unknown fields or recipe names raise ``KeyError`` (with the closest names), bad values ``ValueError``
-    naming the argument; ``--help`` prints every field and exits.
-    """
-    args = list(sys.argv[1:] if argv is None else argv)
-    if "--help" in args or "-h" in args:
-        print(help_text())
-        raise SystemExit(0)
-    options, overrides = parse_args(args, RecipeConfig, options=("config",))
-    return apply_overrides(get_config(options.get("config", default)), overrides)
-
-
-def help_text(cfg: RecipeConfig | None = None) -> str:
-    """Usage, the registered recipes and every field with its type, default and docstring."""
-    cfg = cfg or get_config("cpu_smoke")
-    head = [
-        "usage: emu3_finetune.py [--config NAME] [--section.field VALUE ...] [--bool-field]",
-        f"recipes: {', '.join(sorted(CONFIGS))}; defaults below are {cfg.name}'s",
-    ]
-    return "\n".join(head + describe_fields(cfg))
+def _from_json(value: Any, tp: Any, where: str) -> Any:
+    """The inverse of ``dataclasses.asdict`` + json for the field types used here, strictly: unknown keys and
+    wrong types raise, naming the field."""
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        if value is None:
+            return None
+        return _from_json(value, args[0], where)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise TypeError(f"{where}: expected an object for {tp.__name__}, got {type(value).__name__}")
+        hints = typing.get_type_hints(tp)
+        unknown = sorted(set(value) - set(hints))
+        if unknown:
+            raise KeyError(f"{where}: unknown field(s) {unknown}; known: {sorted(hints)}")
+        return tp(**{k: _from_json(v, hints[k], f"{where}.{k}") for k, v in value.items()})
+    if typing.get_origin(tp) is Literal:
+        if value not in typing.get_args(tp):
+            raise ValueError(f"{where}: {value!r} is not one of {list(typing.get_args(tp))}")
+        return value
+    if typing.get_origin(tp) is tuple:
+        if not isinstance(value, list | tuple):
+            raise TypeError(f"{where}: expected a list, got {type(value).__name__}")
+        items = [args[0]] * len(value) if args[-1] is Ellipsis else args
+        if len(items) != len(value):
+            raise ValueError(f"{where}: expected {len(items)} values, got {len(value)}")
+        return tuple(_from_json(v, t, f"{where}[{i}]") for i, (v, t) in enumerate(zip(value, items)))
+    ok = {bool: (bool,), int: (int,), float: (int, float), str: (str,)}.get(tp)
+    if ok is None:
+        raise TypeError(f"{where}: unsupported field type {tp}")
+    if not isinstance(value, ok) or (tp is not bool and isinstance(value, bool)):
+        raise TypeError(f"{where}: expected {tp.__name__}, got {value!r}")
+    return float(value) if tp is float else value

@@ -250,3 +250,54 @@ def evaluate(
     )  # fmt: skip
     report.metrics.update(forced)
     return report
+
+
+class Evaluator:
+    """The trainer's evaluation component: :func:`evaluate` every ``eval.every_steps`` steps (and at the end) on
+    the held-back episodes, with the run's fixed context bound once; logs the metrics and the decoded-vs-true
+    trajectory figures."""
+
+    def __init__(self, cfg: Any, episodes: Sequence[TokenizedEpisode], *, builder: SampleBuilder,
+                 collate: Callable[[list[list[Any]]], PackedBatch], seq_len: int, rows_per_batch: int,
+                 loss_config: LossConfig, action_tokenizer: Any, accelerator: Any, synced_gpus: bool) -> None:  # fmt: skip
+        self.cfg, self.episodes, self.accelerator = cfg, list(episodes), accelerator
+        self.context = dict(
+            builder=builder, collate=collate, seq_len=seq_len, rows_per_batch=rows_per_batch, loss_config=loss_config,
+            action_tokenizer=action_tokenizer, device=accelerator.device, horizon=cfg.horizon,
+            plot_episodes=cfg.plot_episodes, rank=accelerator.process_index, world=accelerator.num_processes,
+            synced_gpus=synced_gpus, autocast=accelerator.autocast, structured=cfg.structured,
+        )  # fmt: skip
+        self.last: dict[str, float] = {}
+        """Metrics of the last evaluation, with its ``step``."""
+        self.seconds = 0.0
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.cfg.every_steps) and bool(self.episodes)
+
+    def due(self, step: int) -> bool:
+        return self.enabled and step % self.cfg.every_steps == 0
+
+    def run(self, model: Any, step: int, logger: Any) -> dict[str, float]:
+        """Evaluate the (prepared) model at ``step`` on every rank; the main process logs metrics and figures."""
+        import time
+
+        from omnisat_train.training.metrics import trajectory_figure
+
+        t0 = time.perf_counter()
+        model.eval()
+        report = evaluate(self.accelerator.unwrap_model(model), self.episodes, **self.context)
+        model.train()
+        report.metrics["perf/eval_s"] = time.perf_counter() - t0
+        self.seconds += report.metrics["perf/eval_s"]
+        logger.log(report.metrics, step=step)
+        if self.accelerator.is_main_process:
+            for traj in report.trajectories:
+                dims = min(traj.true.shape[1], 8)  # a 60-D hand pose would need 60 panels: show the first 8
+                fig = trajectory_figure(
+                    traj.decoded[:, :dims], traj.true[:, :dims], fps=traj.fps,
+                    title=f"{traj.embodiment} {traj.episode_id}: decoded (dashed) vs true, step {step}",
+                )  # fmt: skip
+                logger.log_figure(f"eval/trajectory/{traj.embodiment}", fig, step=step)
+        self.last = {**report.metrics, "step": step}
+        return report.metrics

@@ -47,7 +47,7 @@ def test_smoke_mode_runs_every_tokenizer_through_the_same_loop(tmp_path, tmp_pat
     assert [r["tokenizer"] for r in recs] == ["omnisat", "fast"]
 
     # One loop, one recipe, one data split; only the tokenizer differs.
-    assert {r["loop"] for r in recs} == {"omnisat_train.training.loop.train"}
+    assert {r["loop"] for r in recs} == {"omnisat_train.training.trainer.train"}
     assert len({r["recipe_hash"] for r in recs}) == 1
     assert len({r["content_hash"] for r in recs}) == 2
     held, train = result["held_episodes"], result["train_episodes"]
@@ -79,7 +79,7 @@ def test_smoke_mode_runs_every_tokenizer_through_the_same_loop(tmp_path, tmp_pat
         assert s["step_time_median_s"] > 0 and s["tokens_per_s"] > 0 and s["chunks_per_step"] > 0
         assert 0 < s["packing_efficiency"] <= 1.0
     assert recs[0]["summary"]["step_time_ratio"] == 1.0 and recs[0]["summary"]["s_per_chunk_ratio"] == 1.0
-    # Round-robin timing: one loop step per tokenizer per round, through the same TrainingRun/train_step.
+    # Round-robin timing: one loop step per tokenizer per round, through the same Trainer.step.
     timing = result["interleaved_timing"]
     assert timing["rounds"] == 2 and all(len(timing["step_s"][t]) == 2 for t in ("omnisat", "fast"))
     assert (

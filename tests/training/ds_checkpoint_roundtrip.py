@@ -16,15 +16,14 @@ from omnisat_train.training.checkpoint import (
     load_training_state,
     save_checkpoint,
 )
-from omnisat_train.training.config import apply_overrides, get_config
 from omnisat_train.training.distributed import build_accelerator
+from omnisat_train.training.registry import parse_cli
 
 stage, run_dir = int(sys.argv[1]), sys.argv[2]
-cfg = apply_overrides(
-    get_config("cpu_smoke"),
-    {"distributed.deepspeed_config": f"launch/ds_zero{stage}.json", "train.mixed_precision": "bf16",
-     "train.global_batch_size": 2, "train.micro_batch_size": 2},
-)  # fmt: skip
+cfg = parse_cli([
+    "--distributed.deepspeed_config", f"launch/ds_zero{stage}.json", "--train.mixed_precision", "bf16",
+    "--train.global_batch_size", "2", "--train.micro_batch_size", "2",
+])  # fmt: skip
 
 
 def make_run(seed):

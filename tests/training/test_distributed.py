@@ -45,7 +45,7 @@ def fixed_rows(run, n: int = 8):
 
 def one_step(run, micro_rows):
     """One real train_step on ``micro_rows`` (this rank's micro-batches); returns (loss, grad norm, grads)."""
-    from omnisat_train.training.loop import train_step
+    from omnisat_train.training.step import train_step
 
     module = run.accelerator.unwrap_model(run.model)
     names = {id(p): name for name, p in module.named_parameters()}
@@ -59,7 +59,7 @@ def one_step(run, micro_rows):
     run.optimizer.optimizer.register_step_pre_hook(capture)
     out = train_step(
         run.model, run.optimizer, run.scheduler, run.accelerator, [run.collate(r) for r in micro_rows],
-        embodiments=run.embodiments, loss_config=run.loss_config, clip_grad_norm=None,
+        embodiments=run.embodiments, loss_config=run.cfg.loss, clip_grad_norm=None,
     )  # fmt: skip
     assert out.applied
     return out.loss, out.grad_norm, grads
@@ -72,14 +72,14 @@ def _worker(mode: str, out: str, smoke: str, *overrides: str) -> None:
     import torch
 
     from omnisat_train.training.config import parse_cli
-    from omnisat_train.training.loop import TrainingRun, train
+    from omnisat_train.training.trainer import Trainer, train
 
     rank = int(os.environ["RANK"])
     report: dict = {}
     if mode == "ddp":
         cfg = parse_cli(cfg_args(smoke, out, "--train.micro_batch_size", "2", "--train.global_batch_size", "8",
                                  "--distributed.expected_world_size", "2"))  # fmt: skip
-        run = TrainingRun(cfg)  # raises unless accelerate really runs 2 processes
+        run = Trainer(cfg)  # raises unless accelerate really runs 2 processes
         assert torch.distributed.get_world_size() == 2 and run.accelerator.num_processes == 2
         report["launch"] = run.launch
         rows = fixed_rows(run)
@@ -94,7 +94,7 @@ def _worker(mode: str, out: str, smoke: str, *overrides: str) -> None:
             )
     elif mode.endswith("_trace"):  # the cpu_smoke recipe's batch shape: micro-batches of 4 rows of 640 tokens
         from omnisat_train.training.config import get_config
-        from omnisat_train.training.loop import TrainingRun
+        from omnisat_train.training.trainer import Trainer
 
         recipe = get_config("cpu_smoke")
         stage = {"zero2_trace": "2", "zero3_trace": "3"}[mode]
@@ -112,10 +112,10 @@ def _worker(mode: str, out: str, smoke: str, *overrides: str) -> None:
             report["head_calls"].append(calls[:])
             calls.clear()
 
-        run = TrainingRun(cfg, on_step=end_of_step)  # train() without its clean-up: this process ends here
+        run = Trainer(cfg, on_step=end_of_step)  # train() without its clean-up: this process ends here
         head = run.accelerator.unwrap_model(run.model).get_output_embeddings()
         head.register_forward_pre_hook(lambda m, args: calls.append(args[0].shape[:-1].numel()))
-        result = run.run()
+        result = run.train()
         report.update(status=result.status, losses=result.losses, micro_batch_size=cfg.train.micro_batch_size)
     else:
         stage = {"zero2": "2", "zero3": "3"}[mode]
@@ -178,7 +178,7 @@ def test_two_rank_ddp_equals_one_rank_with_twice_the_micro_batch(smoke_dir, tmp_
     from safetensors.torch import load_file
 
     from omnisat_train.training.config import parse_cli
-    from omnisat_train.training.loop import TrainingRun
+    from omnisat_train.training.trainer import Trainer
 
     (tmp_path / "two").mkdir()
     reports = torchrun("ddp", tmp_path / "two", smoke_dir)
@@ -191,7 +191,7 @@ def test_two_rank_ddp_equals_one_rank_with_twice_the_micro_batch(smoke_dir, tmp_
     try:
         args = cfg_args(str(smoke_dir), str(tmp_path / "one"), "--train.micro_batch_size", "4",
                         "--train.global_batch_size", "8")  # fmt: skip
-        run = TrainingRun(parse_cli(args))
+        run = Trainer(parse_cli(args))
         assert run.launch["num_processes"] == 1 and run.accelerator.gradient_accumulation_steps == 2
         rows = fixed_rows(run)
         # Ground truth: the loss of all 8 rows as one batch, plain backward, no accelerate, no division.
@@ -263,7 +263,7 @@ def test_zero3_trains_the_recipe_micro_batch_with_the_loss_trace_of_zero2(smoke_
     from transformers import AutoTokenizer
 
     from omnisat_train.training.config import get_config
-    from omnisat_train.training.loop import build_model
+    from omnisat_train.training.model import build_model
 
     # Both runs start from one saved random model: built under ZeRO-3's zero.Init, the recipe's random model gets
     # other random draws than without it (same seed, different weights, 0.0024 apart in the step-1 loss).

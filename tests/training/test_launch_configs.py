@@ -9,7 +9,6 @@ from pathlib import Path
 import pytest
 import yaml
 
-from omnisat_train.training.config import get_config
 from omnisat_train.training.deepspeed_config import (
     check_launcher_env,
     fill_auto,
@@ -19,6 +18,7 @@ from omnisat_train.training.deepspeed_config import (
     uses_cpu_offload,
     zero_stage,
 )
+from omnisat_train.training.registry import get_config
 
 LAUNCH = Path(__file__).resolve().parents[2] / "launch"
 DS_JSONS = sorted(LAUNCH.glob("ds_*.json"))

@@ -15,13 +15,14 @@ from pathlib import Path
 
 import pytest
 
-from omnisat_train.training import loop
-from omnisat_train.training.config import TrainConfig, parse_cli
+from omnisat_train.training import trainer
+from omnisat_train.training.config import TrainConfig
 from omnisat_train.training.metrics import read_metrics_jsonl
+from omnisat_train.training.registry import parse_cli
 from omnisat_train.training.run_lock import RunDirectoryInUse, RunLock
 
-# The shrunk smoke config of the loop tests (the smoke build itself is conftest's session fixture).
-from tests.training.test_loop import ROOT, STEPS, sigterm_at, smoke_cfg
+# The shrunk smoke config of the trainer tests (the smoke build itself is conftest's session fixture).
+from tests.training.test_trainer import ROOT, STEPS, sigterm_at, smoke_cfg
 
 # ---- one run per run directory --------------------------------------------------------------------------------
 
@@ -30,12 +31,12 @@ def test_a_second_run_on_a_live_run_directory_is_refused(smoke_dir, tmp_path):
     run_dir = tmp_path / "cpu_smoke"
     with RunLock(run_dir):  # a first run, alive: this process holds the lock through another open file
         with pytest.raises(RunDirectoryInUse, match=rf"in use by another run \(pid {os.getpid()} on host "):
-            loop.train(smoke_cfg(smoke_dir, tmp_path))
+            trainer.train(smoke_cfg(smoke_dir, tmp_path))
         with pytest.raises(RunDirectoryInUse):  # --resume is refused just the same
-            loop.train(smoke_cfg(smoke_dir, tmp_path, "--resume"))
+            trainer.train(smoke_cfg(smoke_dir, tmp_path, "--resume"))
     assert not (run_dir / "metrics.jsonl").exists() and not (run_dir / "checkpoints").exists()
     # Released: the run now starts (and releases the lock again when it ends).
-    result = loop.train(smoke_cfg(smoke_dir, tmp_path, "--train.max_steps", "1"))
+    result = trainer.train(smoke_cfg(smoke_dir, tmp_path, "--train.max_steps", "1"))
     assert result.status == "completed"
     assert RunLock(run_dir).acquire().held
 
@@ -59,7 +60,7 @@ def test_a_killed_holder_leaves_no_stale_lock(tmp_path):
 
 
 def test_resume_applies_safe_changes_and_refuses_breaking_ones(smoke_dir, tmp_path):
-    first = loop.train(smoke_cfg(smoke_dir, tmp_path), on_step=sigterm_at(2))
+    first = trainer.train(smoke_cfg(smoke_dir, tmp_path), on_step=sigterm_at(2))
     assert first.status == "preempted" and first.step == 2
 
     for args, key in ((("--data.seq_len", "256"), "data.seq_len"), (("--train.seed", "7"), "train.seed"),
@@ -67,11 +68,11 @@ def test_resume_applies_safe_changes_and_refuses_breaking_ones(smoke_dir, tmp_pa
                       (("--train.micro_batch_size", "1", "--train.global_batch_size", "2"), "train.micro_batch_size"),
                       (("--data.num_workers", "1"), "data.num_workers")):  # fmt: skip
         with pytest.raises(ValueError, match=rf"break an exact resume: .*{key}"):
-            loop.train(smoke_cfg(smoke_dir, tmp_path, "--resume", *args))
+            trainer.train(smoke_cfg(smoke_dir, tmp_path, "--resume", *args))
 
     # A new peak lr (and weight decay) on resume is applied from the first resumed step on (the restored
     # optimizer and scheduler would otherwise keep the old one).
-    second = loop.train(
+    second = trainer.train(
         smoke_cfg(smoke_dir, tmp_path, "--resume", "--train.lr", "0.01", "--train.weight_decay", "0")
     )
     assert second.status == "completed" and second.step == STEPS
@@ -101,7 +102,7 @@ def test_a_2048_id_action_vocabulary_starts_with_wandb_offline(smoke_dir, tmp_pa
     tok = OmniSATTokenizer.fit(data, config=config, progress=False)
     assert tok.vocab_size == 2048
 
-    result = loop.train(smoke_cfg(smoke_dir, tmp_path, "--train.max_steps", "1"), action_tokenizer=tok)
+    result = trainer.train(smoke_cfg(smoke_dir, tmp_path, "--train.max_steps", "1"), action_tokenizer=tok)
     assert result.status == "completed" and math.isfinite(result.losses[0])
     start = next(r for r in read_metrics_jsonl(tmp_path / "cpu_smoke" / "metrics.jsonl") if r["step"] == 0)
     assert start["tokenizer/vocab_size"] == 2048 and 0 < start["codebook/usage/action/robot"] <= 1
@@ -166,7 +167,7 @@ def test_sigterm_to_the_process_group_under_accelerate_launch(smoke_dir, tmp_pat
         assert proc.returncode in (1, 143)  # accelerate's own rewriting of the status (documented)
 
     # Requeued: the same command with --resume continues from that checkpoint.
-    resumed = loop.train(
+    resumed = trainer.train(
         parse_cli([*_launch_args(tmp_path, smoke_dir), "--resume", "--train.max_steps", str(step + 1)])
     )
     assert resumed.status == "completed" and resumed.step == step + 1 and len(resumed.losses) == 1

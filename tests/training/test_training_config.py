@@ -1,24 +1,25 @@
 """Recipe config: registry, CLI overrides (types, errors), json round trip, batch and schedule arithmetic."""
 
+import ast
 import dataclasses
+import inspect
+import itertools
 import json
 import math
+import textwrap
+import typing
 
 import pytest
 
 from omnisat_train.training.config import (
-    CONFIGS,
     RecipeConfig,
     TrainConfig,
     config_from_dict,
     config_to_dict,
-    get_config,
-    help_text,
     load_config_json,
-    parse_cli,
     save_config_json,
 )
-from omnisat_train.training.dataclass_cli import field_docs, leaf_fields, type_hints
+from omnisat_train.training.registry import CONFIGS, get_config, parse_cli
 
 
 def test_registry_has_the_recipes_with_paper_hyperparameters():
@@ -45,18 +46,39 @@ def test_unknown_recipe_suggests_the_closest_name():
         get_config("emu3_8B")
 
 
-def test_every_field_has_a_docstring():
+def _field_docstrings(cls: type) -> dict[str, str]:
+    """The string literal under each field of a dataclass (what tyro shows in --help)."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    docs = {}
+    for stmt, nxt in itertools.pairwise(body):
+        if (
+            isinstance(stmt, ast.AnnAssign)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+        ):
+            docs[stmt.target.id] = nxt.value.value
+    return docs
+
+
+def test_every_field_has_a_docstring_and_help_shows_it(capsys):
     def walk(cls, prefix=""):
-        docs = field_docs(cls)
+        hints, docs = typing.get_type_hints(cls), _field_docstrings(cls)
+        n = 0
         for f in dataclasses.fields(cls):
             assert docs.get(f.name), f"field {prefix}{f.name} has no docstring"
-            tp = type_hints(cls)[f.name]
-            if dataclasses.is_dataclass(tp):
-                walk(tp, f"{prefix}{f.name}.")
+            if dataclasses.is_dataclass(hints[f.name]):
+                n += walk(hints[f.name], f"{prefix}{f.name}.")
+            else:
+                n += 1
+        return n
 
-    walk(RecipeConfig)
-    assert len(leaf_fields(RecipeConfig)) > 50
-    assert "--train.lr (float, default 0.001): AdamW peak learning rate." in help_text()
+    assert walk(RecipeConfig) > 50
+    with pytest.raises(SystemExit) as e:
+        parse_cli(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "--train.lr FLOAT" in out and "AdamW peak learning rate. (default: 0.001)" in out
+    assert "--checkpoint.keep_last" in out and "emu3_8b" in out
 
 
 def test_cli_overrides_convert_to_field_types():
@@ -65,11 +87,11 @@ def test_cli_overrides_convert_to_field_types():
             "--config", "emu3_8b",
             "--train.lr", "1e-4",
             "--train.micro_batch_size=2",
-            "--train.betas", "0.9,0.999",
-            "--train.max_steps", "none",
+            "--train.betas", "0.9", "0.999",
+            "--train.max_steps", "None",
             "--train.clip_grad_norm", "0.5",
-            "--loss.vision_loss_off", "human_hand,puma",
-            "--model.gradient_checkpointing", "false",
+            "--loss.vision_loss_off", "human_hand", "puma",
+            "--model.no_gradient_checkpointing",
             "--logging.wandb_mode", "disabled",
             "--resume",
         ]
@@ -87,40 +109,44 @@ def test_cli_overrides_convert_to_field_types():
     assert cfg.train.global_batch_size == 256 and get_config("emu3_8b").train.lr == 5e-5
     # A negative number is a value, not a flag.
     assert parse_cli(["--train.min_lr_ratio", "0", "--train.seed", "-3"]).train.seed == -3
-    assert parse_cli([]).name == "cpu_smoke"
+    assert parse_cli([]).name == "cpu_smoke" and parse_cli(["--config=emu3_8b"]).name == "emu3_8b"
 
 
 @pytest.mark.parametrize(
-    ("argv", "error", "match"),
+    ("argv", "match"),
     [
-        (["--train.lrr", "1e-4"], KeyError, "did you mean --train.lr"),
-        (["--optimizer.lr", "1e-4"], KeyError, "unknown config field --optimizer.lr"),
-        (["--train.lr", "fast"], ValueError, r"--train.lr: could not convert.*\(type float\)"),
-        (["--train.micro_batch_size", "1.5"], ValueError, "train.micro_batch_size"),
-        (["--train.lr_schedule", "linear"], ValueError, r"not one of \['cosine', 'constant'\]"),
-        (["--train.betas", "0.9"], ValueError, "expected 2 comma-separated values"),
-        (["--train.lr"], ValueError, "--train.lr needs a value"),
-        (["--train.micro_batch_size", "none"], ValueError, "type int"),
-        (["--train.lr", "-1"], ValueError, "train.lr must be > 0"),
-        (["--model.dtype", "float16"], ValueError, "not one of"),
-        (["emu3_8b"], ValueError, "unexpected argument 'emu3_8b'"),
-        (["--config", "nope"], KeyError, "unknown recipe config 'nope'"),
+        (["--train.lrr", "1e-4"], "--train.lr"),  # the closest field is suggested
+        (["--optimizer.lr", "1e-4"], "Unrecognized options: --optimizer.lr"),
+        (["--train.lr", "fast"], "fast"),
+        (["--train.micro_batch_size", "1.5"], "1.5"),
+        (["--train.lr_schedule", "linear"], "linear"),
+        (["--train.betas", "0.9"], "--train.betas"),
+        (["--train.lr"], "--train.lr"),
+        (["--model.dtype", "float16"], "float16"),
+        (["emu3_8b"], "emu3_8b"),
     ],
 )
-def test_cli_rejects_bad_input_with_a_clear_error(argv, error, match):
-    with pytest.raises(error, match=match):
-        parse_cli(argv)
-
-
-def test_help_exits_cleanly(capsys):
+def test_cli_rejects_bad_input_with_a_clear_error(argv, match, capsys):
     with pytest.raises(SystemExit) as e:
-        parse_cli(["--help"])
-    assert e.value.code == 0
-    assert "--checkpoint.keep_last" in capsys.readouterr().out
+        parse_cli(argv)
+    assert e.value.code == 2
+    assert match in " ".join(capsys.readouterr().err.split())
+
+
+def test_values_a_config_refuses_and_unknown_recipes_are_errors(capsys):
+    for argv, match in ((["--train.lr", "-1"], "train.lr must be > 0"),
+                        (["--data.seq_len", "4096"], "exceeds model.max_position_embeddings")):  # fmt: skip
+        with pytest.raises(SystemExit) as e:
+            parse_cli(argv)
+        assert e.value.code == 2 and match in " ".join(capsys.readouterr().err.split())  # unwrap rich's lines
+    with pytest.raises(KeyError, match="unknown recipe config 'nope'"):
+        parse_cli(["--config", "nope"])
 
 
 def test_json_round_trip(tmp_path):
-    cfg = parse_cli(["--config", "emu3_8b", "--train.betas", "0.8,0.9", "--loss.vision_loss_off", "a,b"])
+    cfg = parse_cli(
+        ["--config", "emu3_8b", "--train.betas", "0.8", "0.9", "--loss.vision_loss_off", "a", "b"]
+    )
     path = save_config_json(cfg, tmp_path / "run" / "train_config.json")
     data = json.loads(path.read_text())
     assert data["train"]["betas"] == [0.8, 0.9] and data["model"]["hidden_size"] == 4096
@@ -138,7 +164,7 @@ def test_json_load_is_strict():
         config_from_dict(data)
     data = config_to_dict(get_config("cpu_smoke"))
     data["train"]["micro_batch_size"] = "4"
-    with pytest.raises(TypeError, match=r"RecipeConfig\.train\.micro_batch_size: expected an int"):
+    with pytest.raises(TypeError, match=r"RecipeConfig\.train\.micro_batch_size: expected int"):
         config_from_dict(data)
 
 
@@ -178,18 +204,19 @@ def test_run_dir_and_cross_field_checks():
     cfg = parse_cli(["--output_dir", "out", "--run_name", "exp1"])
     assert cfg.run_dir.as_posix() == "out/exp1"
     assert parse_cli([]).run_dir.as_posix() == "runs/cpu_smoke"
-    with pytest.raises(ValueError, match=r"exceeds model\.max_position_embeddings"):
-        parse_cli(["--data.seq_len", "4096"])
     kwargs = get_config("cpu_smoke").model.text_config_kwargs()
     assert kwargs["attention_dropout"] == 0.0 and kwargs["num_hidden_layers"] == 2
 
 
-def test_loss_config_hands_over_to_the_plugin_core():
-    from omnisat_train.loss import LossConfig as CoreLossConfig
+def test_the_recipe_loss_config_is_the_plugin_core_one():
+    from omnisat_train.loss import LossConfig
     from omnisat_train.sequence import Targets
 
-    # The recipe's defaults are the core's (the paper's λ): they cannot drift apart unnoticed.
-    assert get_config("emu3_8b").loss.core() == CoreLossConfig()
+    # One LossConfig: the recipe's field is the core's type, with the paper's λ as defaults.
+    assert get_config("emu3_8b").loss == LossConfig() and (
+        LossConfig().lambda_vis,
+        LossConfig().lambda_act,
+    ) == (0.3, 1.0)
     loss = parse_cli(["--loss.vision_loss_off", "human_hand", "--loss.lambda_vis", "0.5"]).loss
-    assert loss.core().lambda_vis == 0.5
+    assert isinstance(loss, LossConfig) and loss.lambda_vis == 0.5
     assert loss.sample_targets() == {"human_hand": Targets(vision=False)}

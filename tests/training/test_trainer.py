@@ -17,10 +17,12 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from omnisat_train.training import loop
-from omnisat_train.training.checkpoint import read_manifest
-from omnisat_train.training.config import parse_cli
+from omnisat_train.training import step as step_module
+from omnisat_train.training import trainer
+from omnisat_train.training.checkpoint import find_latest_checkpoint, read_manifest
 from omnisat_train.training.metrics import read_metrics_jsonl
+from omnisat_train.training.model import build_model, load_decoder
+from omnisat_train.training.registry import parse_cli
 
 ROOT = Path(__file__).resolve().parents[2]
 STEPS = 4
@@ -40,7 +42,7 @@ def smoke_cfg(smoke_dir: Path, out: Path, *args: str):
 def sigterm_at(step: int):
     """An on_step callback that sends this process SIGTERM (what Slurm sends before preemption) after ``step``."""
 
-    def hook(report: loop.StepReport) -> None:
+    def hook(report: trainer.StepResult) -> None:
         if report.applied and report.step == step:
             os.kill(os.getpid(), signal.SIGTERM)
 
@@ -48,10 +50,10 @@ def sigterm_at(step: int):
 
 
 @pytest.fixture(scope="module")
-def straight(smoke_dir, tmp_path_factory) -> loop.TrainResult:
+def straight(smoke_dir, tmp_path_factory) -> trainer.TrainResult:
     """4 uninterrupted steps, evaluated on the held-back episodes at the end."""
     out = tmp_path_factory.mktemp("straight")
-    return loop.train(
+    return trainer.train(
         smoke_cfg(smoke_dir, out, "--eval.every_steps", str(STEPS), "--eval.plot_episodes", "1")
     )
 
@@ -60,14 +62,14 @@ def test_sigterm_then_resume_continues_exactly(smoke_dir, tmp_path, straight):
     assert straight.status == "completed" and straight.step == STEPS
     assert all(math.isfinite(x) for x in straight.losses) and straight.losses[-1] < straight.losses[0]
 
-    first = loop.train(smoke_cfg(smoke_dir, tmp_path), on_step=sigterm_at(2))
+    first = trainer.train(smoke_cfg(smoke_dir, tmp_path), on_step=sigterm_at(2))
     assert first.status == "preempted" and first.step == 2 and "SIGTERM" in first.message
     assert (
         first.checkpoint.name == "000002"
         and (first.checkpoint / "training_state" / "progress.json").is_file()
     )
 
-    second = loop.train(smoke_cfg(smoke_dir, tmp_path, "--resume"))
+    second = trainer.train(smoke_cfg(smoke_dir, tmp_path, "--resume"))
     assert second.status == "completed" and second.step == STEPS
     # Exact: model, optimizer, scheduler, RNG and the loader position all came back.
     assert first.losses + second.losses == straight.losses
@@ -89,11 +91,11 @@ def test_sigterm_then_resume_continues_exactly(smoke_dir, tmp_path, straight):
     assert runs and all(same_run.fullmatch(r.name) for r in runs), [r.name for r in runs]
 
     # Resuming a finished run does nothing; a fresh start in its directory is refused (it would mix two runs).
-    again = loop.train(smoke_cfg(smoke_dir, tmp_path, "--resume"))
+    again = trainer.train(smoke_cfg(smoke_dir, tmp_path, "--resume"))
     assert again.status == "completed" and again.step == STEPS and again.losses == []
     assert again.checkpoint == second.checkpoint
     with pytest.raises(FileExistsError, match="--resume"):
-        loop.train(smoke_cfg(smoke_dir, tmp_path))
+        trainer.train(smoke_cfg(smoke_dir, tmp_path))
 
 
 def test_checkpoint_tree_loads_for_inference(straight):
@@ -104,8 +106,8 @@ def test_checkpoint_tree_loads_for_inference(straight):
     from omnisat_train.vocab import ActionVocab
 
     ckpt = straight.checkpoint
-    assert ckpt.name == f"{STEPS:06d}" and (ckpt.parent / "last").resolve() == ckpt.resolve()
-    assert sorted(p.name for p in ckpt.parent.iterdir()) == ["000002", "000004", "last"]  # keep_last=2
+    assert ckpt.name == f"{STEPS:06d}" and find_latest_checkpoint(ckpt.parents[1]) == ckpt
+    assert sorted(p.name for p in ckpt.parent.iterdir()) == ["000002", "000004"]  # keep_last=2
     files = {p.relative_to(ckpt).as_posix() for p in ckpt.rglob("*") if p.is_file()}
     assert {
         "pretrained_model/config.json", "pretrained_model/model.safetensors",
@@ -141,13 +143,15 @@ def test_checkpoint_tree_loads_for_inference(straight):
 def test_structured_eval_decodes_every_packet(smoke_dir, tmp_path, straight):
     """Two steps leave the model far from emitting well-formed packets by itself (the plain eval's invalid fraction);
     under the packet grammar every held-back packet decodes strictly."""
-    run = loop.train(smoke_cfg(smoke_dir, tmp_path, "--train.max_steps", "2", "--eval.every_steps", "2",
-                               "--eval.structured", "true"))  # fmt: skip
+    run = trainer.train(smoke_cfg(smoke_dir, tmp_path, "--train.max_steps", "2", "--eval.every_steps", "2",
+                               "--eval.structured"))  # fmt: skip
     assert run.status == "completed" and run.eval["step"] == 2
     for emb in ("robot", "human"):
         assert run.eval[f"eval/invalid_frac/{emb}"] == 0.0 and run.eval[f"eval/chunks/{emb}"] >= 2
         assert math.isfinite(run.eval[f"eval/mae/{emb}"])
-    assert straight.eval["eval/invalid_frac/robot"] > 0  # unconstrained, the same tiny model's packets are not
+    assert (
+        straight.eval["eval/invalid_frac/robot"] > 0
+    )  # unconstrained, the same tiny model's packets are not
 
 
 def test_metrics_jsonl_and_offline_wandb_files(straight):
@@ -193,7 +197,7 @@ def test_metrics_jsonl_and_offline_wandb_files(straight):
 
 
 def test_nonfinite_steps_are_skipped_and_a_streak_stops_with_a_checkpoint(smoke_dir, tmp_path, monkeypatch):
-    real = loop.vla_loss
+    real = step_module.vla_loss
     calls = {"n": 0}
     bad_attempts: set[int] = set()
 
@@ -206,14 +210,17 @@ def test_nonfinite_steps_are_skipped_and_a_streak_stops_with_a_checkpoint(smoke_
         calls["n"] += 1
         return out
 
-    monkeypatch.setattr(loop, "vla_loss", poisoned)
+    monkeypatch.setattr(step_module, "vla_loss", poisoned)
 
     # One bad attempt: skipped, the weights do not move, training goes on to the last step.
     bad_attempts.add(1)
-    run = loop.TrainingRun(smoke_cfg(smoke_dir, tmp_path / "one", "--train.max_steps", "3"))
     snapshots: list[torch.Tensor] = []
-    run.on_step = lambda report: snapshots.append(run.model.lm_head.weight.detach().clone())
-    result = run.run()
+    run = trainer.Trainer(
+        smoke_cfg(smoke_dir, tmp_path / "one", "--train.max_steps", "3"),
+        on_step=lambda report: snapshots.append(run.model.lm_head.weight.detach().clone()),
+    )
+    result = run.train()
+    run.lock.release()
     assert result.status == "completed" and result.step == 3 and len(result.losses) == 4
     assert math.isnan(result.losses[1]) and all(
         math.isfinite(x) for i, x in enumerate(result.losses) if i != 1
@@ -231,7 +238,7 @@ def test_nonfinite_steps_are_skipped_and_a_streak_stops_with_a_checkpoint(smoke_
     calls["n"] = 0
     bad_attempts.clear()
     bad_attempts.update(range(1, 100))
-    result = loop.train(smoke_cfg(smoke_dir, tmp_path / "streak", "--train.nonfinite_patience", "2"))
+    result = trainer.train(smoke_cfg(smoke_dir, tmp_path / "streak", "--train.nonfinite_patience", "2"))
     assert (
         result.status == "nonfinite" and result.step == 1 and "2 non-finite steps in a row" in result.message
     )
@@ -250,10 +257,10 @@ def test_local_checkpoint_directory_is_the_same_code_path(smoke_dir, tmp_path, s
     cfg = smoke_cfg(smoke_dir, tmp_path)
     torch.manual_seed(cfg.train.seed)  # what the run does before building its random model
     text = AutoTokenizer.from_pretrained(smoke_dir / "text_tokenizer")
-    loop.build_model(cfg.model, text).save_pretrained(tmp_path / "emu3-tiny")
+    build_model(cfg.model, text).save_pretrained(tmp_path / "emu3-tiny")
     assert json.loads((tmp_path / "emu3-tiny" / "config.json").read_text())["model_type"] == "emu3_text_model"
 
-    result = loop.train(smoke_cfg(smoke_dir, tmp_path, "--model.path", str(tmp_path / "emu3-tiny")),
+    result = trainer.train(smoke_cfg(smoke_dir, tmp_path, "--model.path", str(tmp_path / "emu3-tiny")),
                         on_step=sigterm_at(2))  # fmt: skip
     assert result.losses == straight.losses[:2]
 
@@ -273,7 +280,7 @@ def test_another_action_tokenizer_gets_its_own_shards(smoke_dir, tmp_path):
     default = json.loads((smoke_dir / "smoke.json").read_text())["artifacts"]["action_tokenizer_hash"]
     assert other.content_hash != default
 
-    result = loop.train(smoke_cfg(smoke_dir, tmp_path), action_tokenizer=other, on_step=sigterm_at(1))
+    result = trainer.train(smoke_cfg(smoke_dir, tmp_path), action_tokenizer=other, on_step=sigterm_at(1))
     assert result.step == 1 and math.isfinite(result.losses[0])
     own = smoke_dir / "tokenized" / other.content_hash
     for emb in ("robot", "human"):
@@ -305,9 +312,9 @@ def test_deepspeed_zero2_in_one_process_resumes_exactly(smoke_dir, tmp_path, mon
         "bf16",
     )
     try:
-        straight = loop.train(smoke_cfg(smoke_dir, tmp_path / "straight", *ds))
-        first = loop.train(smoke_cfg(smoke_dir, tmp_path / "resumed", *ds), on_step=sigterm_at(2))
-        second = loop.train(smoke_cfg(smoke_dir, tmp_path / "resumed", *ds, "--resume"))
+        straight = trainer.train(smoke_cfg(smoke_dir, tmp_path / "straight", *ds))
+        first = trainer.train(smoke_cfg(smoke_dir, tmp_path / "resumed", *ds), on_step=sigterm_at(2))
+        second = trainer.train(smoke_cfg(smoke_dir, tmp_path / "resumed", *ds, "--resume"))
     finally:
         # DeepSpeed initialized a process group; later tests in this process expect none.
         if torch.distributed.is_initialized():
@@ -358,7 +365,7 @@ def test_full_emu3_checkpoint_loads_its_text_decoder(tmp_path, layout):
                     else k.removeprefix("text_model.")): v for k, v in saved.items()}  # fmt: skip
         save_file(renamed, str(tmp_path / "model.safetensors"), metadata={"format": "pt"})
 
-    model = loop.load_decoder(tmp_path, dtype=torch.float32, attn_implementation="sdpa")
+    model = load_decoder(tmp_path, dtype=torch.float32, attn_implementation="sdpa")
     assert type(model).__name__ == "Emu3ForCausalLM" and model.config.vocab_size == 512
     got = model.state_dict()
     assert got.keys() == expected.keys() and all(torch.equal(got[k], expected[k]) for k in expected)
@@ -366,11 +373,11 @@ def test_full_emu3_checkpoint_loads_its_text_decoder(tmp_path, layout):
 
 def test_gradient_checkpointing_and_bf16_autocast(smoke_dir, tmp_path, straight):
     """Recomputing activations in backward changes nothing; bf16 autocast (fp32 master weights) stays close."""
-    ckpt = loop.train(
+    ckpt = trainer.train(
         smoke_cfg(smoke_dir, tmp_path / "gc", "--model.gradient_checkpointing"), on_step=sigterm_at(2)
     )
     assert ckpt.losses == pytest.approx(straight.losses[:2], rel=1e-6)
-    bf16 = loop.train(
+    bf16 = trainer.train(
         smoke_cfg(smoke_dir, tmp_path / "bf16", "--train.mixed_precision", "bf16"), on_step=sigterm_at(2)
     )
     assert bf16.losses == pytest.approx(straight.losses[:2], rel=2e-2) and bf16.losses != straight.losses[:2]
