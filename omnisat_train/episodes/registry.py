@@ -1,4 +1,4 @@
-"""Named dev datasets (the ``../shared/data`` folders, or the slices of them in ``tests/data``), with layouts,
+"""Named dev datasets (full copies of the public datasets, or the slices of them in ``tests/data``), with layouts,
 rates and the conversions each needs. One entry per dataset; ``load_dev_dataset(name, root)`` returns episodes.
 
 Every entry documents its units, so a benchmark can report errors in original units.

@@ -1,6 +1,6 @@
 """Build the ``Accelerator`` a recipe trains with, and refuse the launches that silently go wrong.
 
-Measured pitfalls this guards against (../shared/notes/stack-on-cpu.md):
+Measured pitfalls this guards against (accelerate 1.16, DeepSpeed 0.19, torch 2.13 on CPU):
 
 - ``accelerate launch --cpu --num_processes 2`` starts one process; ``--multi_gpu`` without a GPU starts two
   independent runs. Both look like training. -> ``WORLD_SIZE`` from the launcher must equal

@@ -71,7 +71,7 @@ _register(
             build_smoke_data=True,
             num_workers=0,
         ),
-        # bf16 autocast is slower than fp32 on CPU (measured in ../shared/notes/stack-on-cpu.md).
+        # bf16 autocast measured slower than fp32 for this model size on the 2-core CPU machines CI uses.
         train=TrainConfig(
             lr=1e-3,
             global_batch_size=8,
