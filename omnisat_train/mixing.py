@@ -39,7 +39,7 @@ import torch
 import yaml
 
 from omnisat_train.records import TokenizedEpisode
-from omnisat_train.shards import ShardFormatError, ShardReader, ShardSet
+from omnisat_train.shards import ShardFormatError, ShardSet
 
 log = logging.getLogger(__name__)
 
@@ -134,25 +134,51 @@ def load_mixture(name_or_path: str | Path) -> Mixture:
 # --------------------------------------------------------------------------------------------- one source
 
 
+def source_shards(source: MixtureSource, data_root: str | Path) -> tuple[list[Path], dict[Path, ShardSet]]:
+    """The tar shards a source's pattern matches (sorted) and the opened shard sets (folders) holding them."""
+    pattern = str(Path(data_root) / source.shards)
+    paths = sorted(Path(p) for p in glob.glob(pattern))
+    if not paths:
+        raise FileNotFoundError(f"mixture source {source.embodiment!r}: no shard matches {pattern}")
+    sets = {
+        d: ShardSet.open(d, expect_embodiment=source.embodiment) for d in sorted({p.parent for p in paths})
+    }
+    return paths, sets
+
+
+def vq_codebook_size(mixture: Mixture, data_root: str | Path) -> int | None:
+    """The VQ codebook size recorded (at pretokenization) with the mixture's shard sets that hold images; None
+    when none does. Sets made with VQ models of different sizes cannot be mixed."""
+    sizes: dict[int, Path] = {}
+    for src in mixture.sources:
+        for root, shard_set in source_shards(src, data_root)[1].items():
+            if shard_set.vq_codebook_size is not None:
+                sizes.setdefault(shard_set.vq_codebook_size, root)
+    if len(sizes) > 1:
+        raise ShardFormatError(
+            f"mixture {mixture.name!r}: shard sets made with VQ codebooks of different sizes "
+            + ", ".join(f"{n} ({root})" for n, root in sorted(sizes.items()))
+        )
+    return next(iter(sizes), None)
+
+
 class SourceIndex:
-    """The samples of one mixture source as one flat index ``0..N-1`` over its shards (in path order)."""
+    """The samples of one mixture source as one flat index ``0..N-1`` over its shards (in path order).
+
+    Its readers verify every member's checksum and range-check the ids against the sizes in ``meta.json``.
+    """
 
     def __init__(self, source: MixtureSource, data_root: str | Path) -> None:
+        paths, sets = source_shards(source, data_root)
         pattern = str(Path(data_root) / source.shards)
-        paths = sorted(Path(p) for p in glob.glob(pattern))
-        if not paths:
-            raise FileNotFoundError(f"mixture source {source.embodiment!r}: no shard matches {pattern}")
-        sets: dict[Path, ShardSet] = {}
+        listed = {d: {e.path.name: e.num_samples for e in ss.shards} for d, ss in sets.items()}
         counts = []
         for p in paths:
-            if p.parent not in sets:
-                sets[p.parent] = ShardSet.open(p.parent, expect_embodiment=source.embodiment)
-            listed = {e.path.name: e.num_samples for e in sets[p.parent].shards}
-            if p.name not in listed:
+            if p.name not in listed[p.parent]:
                 raise ShardFormatError(
                     f"{p}: not listed in {p.parent / 'meta.json'} (stray or unfinished shard)"
                 )
-            counts.append(listed[p.name])
+            counts.append(listed[p.parent][p.name])
         hashes = {s.content_hash for s in sets.values()}
         if len(hashes) != 1:
             raise ShardFormatError(
@@ -160,7 +186,7 @@ class SourceIndex:
             )
         self.source = source
         self.content_hash = hashes.pop()
-        self.readers = [ShardReader(p) for p in paths]
+        self.readers = [sets[p.parent].reader(p) for p in paths]
         self.counts = np.array(counts, dtype=np.int64)
         self.offsets = np.concatenate([[0], np.cumsum(self.counts)])
         self.size = int(self.offsets[-1])

@@ -13,7 +13,10 @@ How the work is cut, and why that makes it resumable:
   shard or nothing under the final names. A restarted run (any world size) skips finished shards and redoes the
   rest: no episode is duplicated or lost, and the shards come out byte-identical to an uninterrupted run.
 - Each journal entry carries a fingerprint (action tokenizer hash, spec, VQ and text tokenizer identity, the shard's
-  episode ids); resuming with anything different is refused instead of mixing two tokenizations in one set.
+  episode ids); resuming with anything different is refused instead of mixing two tokenizations in one set. The
+  VQ identity is its weights and code-changing config values, not the folder it was loaded from.
+- Each journal entry is also the shard's index: per sample its key, episode id, token counts and a CRC-32
+  of every member, which the readers verify (see :mod:`omnisat_train.shards`).
 - Once every shard is done, :func:`finalize_shard_set` writes ``meta.json`` (counts, content hash, spec, shard
   list) and ``report.json`` (every skipped episode with its reason).
 
@@ -42,10 +45,12 @@ from omnisat_train.embodiment import EmbodimentSpec
 from omnisat_train.episodes.episode import Episode
 from omnisat_train.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode
 from omnisat_train.shards import (
+    CHECKSUM,
     SHARD_FORMAT,
     ShardFormatError,
     atomic_write_json,
     episode_token_counts,
+    read_journal,
     write_shard,
 )
 from omnisat_train.tokenizer.normalize import NormStats, RunningStats
@@ -64,16 +69,39 @@ class FrameTokenizer(Protocol):
         ...
 
 
+def _generic_config_keys() -> set[str]:
+    """Keys every ``PretrainedConfig`` has (path, versions, output flags, labels): they never change the codes, and
+    ``_name_or_path`` differs between ``vqvae``, ``vqvae/`` and a copied folder of the same weights."""
+    from transformers import PretrainedConfig
+
+    return set(PretrainedConfig().to_dict()) | {"transformers_version", "architectures", "_name_or_path"}
+
+
+def vq_semantic_config(config: Any) -> dict[str, Any]:
+    """The VQ config values that decide the codes: the model's own fields, without the generic
+    ``PretrainedConfig`` ones (path, versions, dtype, output flags) or dropout (inactive in eval)."""
+    generic = _generic_config_keys()
+    d = {k: v for k, v in config.to_dict().items() if k not in generic and not k.startswith("_")}
+    return {
+        "model_type": getattr(config, "model_type", ""),
+        **{k: v for k, v in d.items() if "dropout" not in k},
+    }
+
+
 def vq_fingerprint(encoder: Any) -> str:
-    """Identity of a VQ encoder: its model config, weights and pixel normalization (part of the shard fingerprint)."""
+    """Identity of a VQ encoder: its weights (names, dtypes, shapes, bytes), the config values that change the
+    codes and the pixel normalization; part of the shard fingerprint. Where the weights were loaded from is not
+    part of it: the same model under any path (or freshly built in memory) fingerprints the same."""
     h = hashlib.sha256()
     vqvae = getattr(encoder, "vqvae", None)
     if vqvae is None:
         return type(encoder).__name__
-    h.update(vqvae.config.to_json_string(use_diff=False).encode())
+    h.update(type(vqvae).__name__.encode())
+    h.update(json.dumps(vq_semantic_config(vqvae.config), sort_keys=True).encode())
     for name, t in sorted(vqvae.state_dict().items()):
-        h.update(name.encode())
-        h.update(t.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        h.update(t.view(-1).view(torch.uint8).numpy().tobytes())
     for attr in ("mean", "std"):
         if hasattr(encoder, attr):
             h.update(np.asarray(getattr(encoder, attr), dtype=np.float32).tobytes())
@@ -226,6 +254,16 @@ def check_stats_agree(
 
 
 # --------------------------------------------------------------------------------------------- tokenizing
+
+
+def _frames_codebook_size(frames: Any) -> int:
+    """Number of codes of a VQ adapter (``codebook_size``, or its model's config)."""
+    size = getattr(frames, "codebook_size", None)
+    if size is None and getattr(frames, "vqvae", None) is not None:
+        size = frames.vqvae.config.codebook_size
+    if size is None:
+        raise ValueError(f"{type(frames).__name__}: no codebook_size to record with the shards")
+    return int(size)
 
 
 def _text_fingerprint(text_tokenizer: Any) -> str:
@@ -396,8 +434,12 @@ def _write_shard(
     entries = []
     if records:
         # Keys are the episode's global index: unique in the set, free of '.' and '/', stable across resumes.
-        write_shard(root / f"{shard_name(s)}.tar", [(f"e{index_of[r.episode_id]:09d}", r) for r in records])
-        entries = [{"episode_id": r.episode_id, **episode_token_counts(r)} for r in records]
+        index = write_shard(
+            root / f"{shard_name(s)}.tar", [(f"e{index_of[r.episode_id]:09d}", r) for r in records]
+        )
+        entries = [
+            {"episode_id": r.episode_id, **e, **episode_token_counts(r)} for r, e in zip(records, index)
+        ]
     atomic_write_json(root / f"{shard_name(s)}.json", {
         "shard": f"{shard_name(s)}.tar" if records else None,
         "index": s,
@@ -464,7 +506,12 @@ def pretokenize_embodiment(
         )
         journal = root / f"{shard_name(s)}.json"
         if journal.is_file():
-            done = json.loads(journal.read_text())
+            done = read_journal(journal)
+            if any("checksums" not in e for e in done["episodes"]):
+                raise ShardFormatError(
+                    f"{journal}: finished by an older pretokenize (shard format 1, no sample checksums); "
+                    f"use a fresh output folder or delete {root}"
+                )
             if done.get("fingerprint") != shard_fp:
                 raise ShardFormatError(
                     f"{journal}: finished with a different setup ({done.get('fingerprint')} vs {shard_fp}); "
@@ -502,7 +549,12 @@ def finalize_shard_set(
         {"instruction_tokens": 0, "vq_tokens": 0, "action_tokens": 0, "frames": 0},
     )
     for i in range(n_shards):
-        j = json.loads((root / f"{shard_name(i)}.json").read_text())
+        journal = root / f"{shard_name(i)}.json"
+        j = read_journal(journal)
+        if any("checksums" not in e for e in j["episodes"]):
+            raise ShardFormatError(
+                f"{journal}: no sample checksums (shard format 1); re-run it in a fresh folder"
+            )
         skipped.extend(j["skipped"])
         if j["shard"]:
             shards.append({"file": j["shard"], "num_samples": len(j["episodes"])})
@@ -516,6 +568,10 @@ def finalize_shard_set(
         "embodiment": spec.name,
         "action_tokenizer_hash": fp["action_tokenizer_hash"],
         "action_vocab_size": int(tok.action.vocab_size),
+        # Id ranges the readers check every sample against; the training run takes its visual codebook from here.
+        "vq_codebook_size": _frames_codebook_size(tok.frames) if spec.camera_views else None,
+        "text_vocab_size": len(tok.text),
+        "checksum": CHECKSUM,
         "fingerprint": fp,
         "spec": spec.to_dict(),
         "episodes_per_shard": episodes_per_shard,

@@ -4,9 +4,11 @@ A shard set is a folder::
 
     <root>/<embodiment>/
         shard-000000.tar     webdataset samples, one per episode (members below)
-        shard-000000.json    the shard's journal entry: written after the tar, it marks the shard as done
+        shard-000000.json    the shard's journal entry: written after the tar, it marks the shard as done and
+                             holds the shard index (per sample: key, episode id, token counts, member checksums)
         ...
-        meta.json            the set: format, embodiment spec, action tokenizer content hash, counts, shard list
+        meta.json            the set: format, embodiment spec, action tokenizer content hash, id ranges (VQ
+                             codebook, action and text vocab sizes), counts, shard list
         norm_stats.json      normalization stats the action tokenizer was checked against
         report.json          skipped (bad) episodes with their reasons
 
@@ -23,15 +25,26 @@ Integer arrays are stored as int16 when every value fits (Emu3's 32768-entry cod
 int32 otherwise; they are always read back as int32. Tars are written with a fixed mtime, so the same episodes give
 byte-identical shards (which is what the resume test checks), and atomically (temp file + rename), so a killed writer
 never leaves a truncated shard behind under the final name.
+
+**Integrity.** A flipped bit inside an id array still decodes to valid, in-range ids that would train silently, so
+the shard index in each journal stores a CRC-32 of every member, and the readers of a shard set verify each member
+they read. CRC-32 (what TFRecord and Parquet put on every record / page) catches accidental corruption, the threat
+here, not tampering; ``zlib.crc32`` runs at ~5 GB/s where ``hashlib.blake2b`` runs at ~0.8 GB/s on the CI machine.
+Ids are also range-checked on read against the sizes recorded in ``meta.json``. Both together cost ~9 µs per
+smoke sample (a ~35 µs read + decode). Either failure, and any unreadable file or member, is a
+:class:`ShardFormatError` naming the file, the sample key and the member. Format-1 sets (no checksums) are refused
+with a re-run hint.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import logging
 import os
 import re
 import tarfile
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,13 +55,54 @@ import webdataset as wds
 
 from omnisat_train.records import FrameTokens, TokenizedEpisode
 
-SHARD_FORMAT = "omnisat-train/tokenized-episode-shards/1"
+log = logging.getLogger(__name__)
+
+SHARD_FORMAT = "omnisat-train/tokenized-episode-shards/2"
+"""2: per-member checksums in the shard journals, id ranges (VQ codebook, text vocab) in ``meta.json``."""
+OLD_FORMATS = ("omnisat-train/tokenized-episode-shards/1",)
+CHECKSUM = "crc32"
 SHARD_GLOB = "shard-*.tar"
 INT16_MAX = np.iinfo(np.int16).max
 
 
 class ShardFormatError(ValueError):
     """A shard or shard set that is not what this reader expects (wrong format, hash, embodiment, corrupt)."""
+
+
+def member_checksum(data: bytes) -> int:
+    """The checksum of one member's bytes (CRC-32, stored as 8 hex digits)."""
+    return zlib.crc32(data)
+
+
+def read_json(path: str | Path, what: str) -> dict[str, Any]:
+    """A json object from ``path``; a missing, unreadable or non-object file is a :class:`ShardFormatError`
+    naming the file, what it should be and what is wrong."""
+    path = Path(path)
+    try:
+        obj = json.loads(path.read_bytes())
+    except FileNotFoundError:
+        raise ShardFormatError(f"{path}: {what} is missing") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ShardFormatError(f"{path}: {what} is not readable JSON ({e})") from None
+    if not isinstance(obj, dict):
+        raise ShardFormatError(f"{path}: {what} must be a JSON object, got {type(obj).__name__}")
+    return obj
+
+
+def journal_path(shard: str | Path) -> Path:
+    """The journal entry (``shard-XXXXXX.json``) of a tar shard."""
+    return Path(shard).with_suffix(".json")
+
+
+def read_journal(path: str | Path) -> dict[str, Any]:
+    """A shard journal entry, checked for its ``episodes`` list (errors name the file)."""
+    j = read_json(path, "shard journal")
+    missing = {"shard", "fingerprint", "episodes", "skipped"} - set(j)
+    if missing:
+        raise ShardFormatError(f"{path}: shard journal lacks {sorted(missing)}")
+    if not isinstance(j["episodes"], list) or not all(isinstance(e, dict) for e in j["episodes"]):
+        raise ShardFormatError(f"{path}: shard journal's 'episodes' is not a list of objects")
+    return j
 
 
 # --------------------------------------------------------------------------------------------- sample <-> bytes
@@ -132,36 +186,96 @@ def encode_episode(ep: TokenizedEpisode, key: str) -> dict[str, Any]:
     return sample
 
 
-def decode_episode(files: dict[str, bytes]) -> TokenizedEpisode:
-    """The inverse of :func:`encode_episode` (member extension -> bytes, without the key)."""
+#: ``meta.json`` field bounding the ids of each integer member (a ``decode_episode`` id limit).
+ID_LIMIT_FIELDS = {
+    "vq.npy": "vq_codebook_size",
+    "action_ids.npy": "action_vocab_size",
+    "instruction.npy": "text_vocab_size",
+}
+
+
+def _member_array(files: dict[str, bytes], ext: str, integer: bool = True) -> np.ndarray:
+    try:
+        a = _npy_load(files[ext])
+    except KeyError:
+        raise ShardFormatError(f"sample is missing member {ext!r} (has {sorted(files)})") from None
+    except (ValueError, EOFError, OSError) as e:
+        raise ShardFormatError(f"member {ext!r} is not a readable .npy array ({e})") from None
+    if integer and a.dtype.kind not in "iu" and a.size:
+        raise ShardFormatError(f"member {ext!r} holds {a.dtype}, expected integer ids")
+    return a
+
+
+_UNSIGNED = {np.dtype(f"<i{n}"): np.dtype(f"<u{n}") for n in (2, 4, 8)}
+
+
+def _check_ids(a: np.ndarray, ext: str, limit: int | None) -> None:
+    if limit is None or a.size == 0:
+        return
+    # One pass: viewed as unsigned, a negative id is >= 2**(bits - 1), above every valid id a signed dtype holds.
+    unsigned = _UNSIGNED.get(a.dtype) or np.dtype(a.dtype.str.replace("i", "u"))
+    top = 1 << (8 * a.itemsize - (a.dtype.kind == "i"))
+    if int(a.view(unsigned).max()) >= min(limit, top):
+        bad = int(a.min()) if a.min() < 0 else int(a.max())
+        raise ShardFormatError(
+            f"member {ext!r}: id {bad} outside [0, {limit}) ({ID_LIMIT_FIELDS[ext]} recorded in meta.json)"
+        )
+
+
+def decode_episode(
+    files: dict[str, bytes], id_limits: dict[str, int | None] | None = None
+) -> TokenizedEpisode:
+    """The inverse of :func:`encode_episode` (member extension -> bytes, without the key).
+
+    ``id_limits`` (member -> id bound, e.g. :attr:`ShardSet.id_limits`) range-checks the id members. Anything
+    unreadable is a :class:`ShardFormatError` naming the member and what is wrong.
+    """
+    limits = id_limits or {}
+    if "json" not in files:
+        raise ShardFormatError(f"sample is missing member 'json' (has {sorted(files)})")
     try:
         header = json.loads(files["json"])
-        lengths = _npy_load(files["action_lengths.npy"]).astype(np.int64)
-        ids = _npy_load(files["action_ids.npy"]).astype(np.int32)
-        instruction = _npy_load(files["instruction.npy"]).astype(np.int32)
-    except KeyError as e:
-        raise ShardFormatError(f"sample is missing member {e.args[0]!r} (has {sorted(files)})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ShardFormatError(f"member 'json' is not readable JSON ({e})") from None
+    missing = {"episode_id", "embodiment", "num_frames", "meta"} - set(
+        header if isinstance(header, dict) else ()
+    )
+    if missing:
+        raise ShardFormatError(f"member 'json' lacks {sorted(missing)}")
+    lengths = _member_array(files, "action_lengths.npy").astype(np.int64)
+    ids = _member_array(files, "action_ids.npy")
+    instruction = _member_array(files, "instruction.npy")
+    _check_ids(ids, "action_ids.npy", limits.get("action_ids.npy"))
+    _check_ids(instruction, "instruction.npy", limits.get("instruction.npy"))
     n = header["num_frames"]
-    if len(lengths) != n or int(lengths.sum()) != len(ids):
+    if len(lengths) != n or int(lengths.sum()) != len(ids) or (lengths.size and lengths.min() < 0):
         raise ShardFormatError(
             f"episode {header['episode_id']!r}: {len(lengths)} packet lengths summing to {int(lengths.sum())} "
             f"for {n} frames and {len(ids)} action ids"
         )
     if "vq.npy" in files:
-        vq = _npy_load(files["vq.npy"]).astype(np.int32)
-        views = [list(frame) for frame in vq]
+        vq = _member_array(files, "vq.npy")
+        _check_ids(vq, "vq.npy", limits.get("vq.npy"))
+        if vq.ndim != 4 or len(vq) != n:
+            raise ShardFormatError(f"member 'vq.npy': shape {vq.shape}, expected [{n} frames, views, h, w]")
+        views = [list(frame) for frame in vq.astype(np.int32)]
     else:
         views = [[] for _ in range(n)]
-    packets = np.split(ids, np.cumsum(lengths)[:-1])
-    actions = np.array(_npy_load(files["actions.npy"]), dtype=np.float32) if "actions.npy" in files else None
-    return TokenizedEpisode(
-        episode_id=header["episode_id"],
-        embodiment=header["embodiment"],
-        instruction_ids=instruction,
-        frames=[FrameTokens(views=v, action_ids=p) for v, p in zip(views, packets)],
-        actions=actions,
-        meta=header["meta"],
-    )
+    packets = np.split(ids.astype(np.int32), np.cumsum(lengths)[:-1])
+    actions = None
+    if "actions.npy" in files:
+        actions = np.array(_member_array(files, "actions.npy", integer=False), dtype=np.float32)
+    try:
+        return TokenizedEpisode(
+            episode_id=header["episode_id"],
+            embodiment=header["embodiment"],
+            instruction_ids=instruction.astype(np.int32),
+            frames=[FrameTokens(views=v, action_ids=p) for v, p in zip(views, packets)],
+            actions=actions,
+            meta=header["meta"],
+        )
+    except ValueError as e:
+        raise ShardFormatError(str(e)) from None
 
 
 def episode_token_counts(ep: TokenizedEpisode) -> dict[str, int]:
@@ -192,46 +306,57 @@ def atomic_write_json(path: str | Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
 
 
-def write_shard(path: str | Path, samples: Iterable[tuple[str, TokenizedEpisode]]) -> list[str]:
-    """Write ``(key, episode)`` pairs to one tar shard, atomically; returns the keys written."""
+def write_shard(path: str | Path, samples: Iterable[tuple[str, TokenizedEpisode]]) -> list[dict[str, Any]]:
+    """Write ``(key, episode)`` pairs to one tar shard, atomically; returns its index, one entry per sample in
+    write order: ``{"key", "checksums": {member: CRC-32 as 8 hex digits}}`` (what the shard journal stores)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    keys = []
+    index = []
     try:
         with open(tmp, "wb") as f:
             # mtime=0: byte-identical shards for identical content; encoder=False: members are already bytes.
             with wds.TarWriter(f, encoder=False, mtime=0) as writer:
                 for key, ep in samples:
-                    writer.write(encode_episode(ep, key))
-                    keys.append(key)
+                    sample = encode_episode(ep, key)
+                    writer.write(sample)
+                    sums = {ext: f"{member_checksum(b):08x}" for ext, b in sample.items() if ext != "__key__"}
+                    index.append({"key": key, "checksums": sums})
             f.flush()
             os.fsync(f.fileno())
+        keys = [e["key"] for e in index]
+        if len(set(keys)) != len(keys):
+            raise ValueError(f"{path}: duplicate sample keys")
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
-    if len(set(keys)) != len(keys):
-        raise ValueError(f"{path}: duplicate sample keys")
-    return keys
+    return index
 
 
 class ShardReader:
-    """Random access to the samples of one tar shard.
+    """Random access to the samples of one tar shard, verified against its journal's checksums.
 
-    The index (key -> member offsets) is built from the tar headers on first use; reads are a seek and a read per
-    member. The file is (re)opened lazily per process, so a reader created before a DataLoader forks its workers is
-    safe to use in each of them.
+    The index (key -> member offsets) is built from the tar headers on first use, together with the expected
+    checksum of every member from the shard journal (``shard-XXXXXX.json`` beside the tar); reads are a seek, a
+    read and a CRC-32 per member. ``verify``: True requires the journal's checksums (what a shard set's readers do),
+    None uses them when the journal is there (a bare tar reads unverified), False skips them. ``id_limits``
+    range-checks the ids on decode. The file is (re)opened lazily per process, so a reader created before a
+    DataLoader forks its workers is safe to use in each of them.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(
+        self, path: str | Path, *, verify: bool | None = None, id_limits: dict[str, int | None] | None = None
+    ) -> None:
         self.path = Path(path)
+        self.verify, self.id_limits = verify, dict(id_limits or {})
         self._index: list[tuple[str, dict[str, tuple[int, int]]]] | None = None
+        self._checksums: list[dict[str, int]] | None = None
         self._file = None
         self._pid = -1
 
     def _build_index(self) -> list[tuple[str, dict[str, tuple[int, int]]]]:
         groups: dict[str, dict[str, tuple[int, int]]] = {}
-        size = self.path.stat().st_size
         try:
+            size = self.path.stat().st_size
             with tarfile.open(self.path, "r:") as tar:
                 for m in tar:
                     if not m.isfile():
@@ -240,9 +365,50 @@ class ShardReader:
                         raise ShardFormatError(f"{self.path}: truncated inside member {m.name!r}")
                     key, _, ext = m.name.rpartition("/")[2].partition(".")
                     groups.setdefault(key, {})[ext] = (m.offset_data, m.size)
-        except tarfile.TarError as e:
+        except FileNotFoundError:
+            raise ShardFormatError(f"{self.path}: shard is missing") from None
+        except (tarfile.TarError, OSError) as e:
             raise ShardFormatError(f"{self.path}: not a readable tar shard ({e})") from e
-        return list(groups.items())
+        index = list(groups.items())
+        self._checksums = self._load_checksums(index)
+        return index
+
+    def _load_checksums(
+        self, index: list[tuple[str, dict[str, tuple[int, int]]]]
+    ) -> list[dict[str, int]] | None:
+        """Expected member checksums, aligned with ``index``; checks the tar holds exactly the journal's samples."""
+        journal = journal_path(self.path)
+        if self.verify is False or (self.verify is None and not journal.is_file()):
+            return None
+        entries = read_journal(journal)["episodes"]
+        if not all("checksums" in e and "key" in e for e in entries):
+            if self.verify is None:
+                log.warning("%s: journal has no checksums (format 1); reading unverified", journal)
+                return None
+            raise ShardFormatError(
+                f"{journal}: no sample checksums (written by an older pretokenize, shard format 1); "
+                "re-run pretokenization (recipes/pretokenize.py) into a fresh folder"
+            )
+        if len(entries) != len(index):  # a tar cut between samples still parses: count them
+            raise ShardFormatError(
+                f"{self.path}: {len(index)} samples, its journal {journal.name} lists {len(entries)}"
+            )
+        checksums = []
+        for (key, members), e in zip(index, entries):
+            if e["key"] != key:
+                raise ShardFormatError(
+                    f"{self.path}: sample {key!r} where its journal {journal.name} has {e['key']!r}"
+                )
+            sums = e["checksums"]
+            if not isinstance(sums, dict) or set(sums) != set(members):
+                raise ShardFormatError(
+                    f"{self.path} sample {key!r}: members {sorted(members)}, its journal lists {sums!r}"
+                )
+            try:
+                checksums.append({ext: int(h, 16) for ext, h in sums.items()})
+            except (TypeError, ValueError):
+                raise ShardFormatError(f"{journal}: sample {key!r} has a malformed checksum") from None
+        return checksums
 
     @property
     def index(self) -> list[tuple[str, dict[str, tuple[int, int]]]]:
@@ -264,18 +430,28 @@ class ShardReader:
         return self._file
 
     def read_raw(self, i: int) -> dict[str, bytes]:
-        """Member bytes of sample ``i`` (extension -> bytes)."""
-        _, members = self.index[i]
+        """Member bytes of sample ``i`` (extension -> bytes), each checked against its journal checksum."""
+        key, members = self.index[i]
+        expected = self._checksums[i] if self._checksums is not None else None
         fh = self._fh()
         out = {}
         for ext, (offset, size) in members.items():
             fh.seek(offset)
-            out[ext] = fh.read(size)
+            data = out[ext] = fh.read(size)
+            if len(data) != size:
+                raise ShardFormatError(f"{self.path} sample {i} ({key!r}): member {ext!r} truncated")
+            if expected is not None and member_checksum(data) != expected[ext]:
+                raise ShardFormatError(
+                    f"{self.path} sample {i} ({key!r}): member {ext!r} does not match its {CHECKSUM} checksum in "
+                    f"{journal_path(self.path).name}: the shard is corrupt (restore it, or delete it and its "
+                    "journal and re-run pretokenization to rewrite it)"
+                )
         return out
 
     def __getitem__(self, i: int) -> TokenizedEpisode:
+        raw = self.read_raw(i)
         try:
-            return decode_episode(self.read_raw(i))
+            return decode_episode(raw, self.id_limits)
         except ShardFormatError as e:
             raise ShardFormatError(f"{self.path} sample {i} ({self.index[i][0]!r}): {e}") from None
 
@@ -337,11 +513,28 @@ class ShardSet:
                 else ""
             )
             raise ShardFormatError(f"{root}: no meta.json, not a finalized shard set{hint}")
-        meta = json.loads(meta_path.read_text())
+        meta = read_json(meta_path, "shard set manifest")
+        if meta.get("format") in OLD_FORMATS:
+            raise ShardFormatError(
+                f"{meta_path}: shard format {meta['format']!r} has no sample checksums or id ranges; "
+                f"re-run pretokenization (recipes/pretokenize.py) into a fresh folder to get {SHARD_FORMAT!r}"
+            )
         if meta.get("format") != SHARD_FORMAT:
             raise ShardFormatError(
-                f"{root}: format {meta.get('format')!r}, this reader expects {SHARD_FORMAT!r}"
+                f"{meta_path}: format {meta.get('format')!r}, this reader expects {SHARD_FORMAT!r}"
             )
+        need = {"embodiment", "action_tokenizer_hash", "shards", *ID_LIMIT_FIELDS.values()}
+        missing = need - set(meta)
+        if missing:
+            raise ShardFormatError(f"{meta_path}: shard set manifest lacks {sorted(missing)}")
+        if not isinstance(meta["shards"], list) or not all(
+            isinstance(s, dict) and {"file", "num_samples"} <= set(s) for s in meta["shards"]
+        ):
+            raise ShardFormatError(f"{meta_path}: 'shards' must be a list of {{file, num_samples}} entries")
+        for name in ID_LIMIT_FIELDS.values():
+            v = meta[name]
+            if v is not None and (not isinstance(v, int) or v < 1):
+                raise ShardFormatError(f"{meta_path}: {name} must be a positive integer or null, got {v!r}")
         if expect_embodiment is not None and meta["embodiment"] != expect_embodiment:
             raise ShardFormatError(
                 f"{root}: holds embodiment {meta['embodiment']!r}, expected {expect_embodiment!r}"
@@ -366,6 +559,16 @@ class ShardSet:
         return self.meta["action_tokenizer_hash"]
 
     @property
+    def vq_codebook_size(self) -> int | None:
+        """Codes of the VQ model that made the grids (None: pretokenized without one)."""
+        return self.meta["vq_codebook_size"]
+
+    @property
+    def id_limits(self) -> dict[str, int | None]:
+        """Member -> id bound recorded at pretokenization (what :func:`decode_episode` range-checks)."""
+        return {ext: self.meta[name] for ext, name in ID_LIMIT_FIELDS.items()}
+
+    @property
     def shards(self) -> list[ShardEntry]:
         return [ShardEntry(self.root / s["file"], int(s["num_samples"])) for s in self.meta["shards"]]
 
@@ -373,10 +576,14 @@ class ShardSet:
     def num_samples(self) -> int:
         return sum(s.num_samples for s in self.shards)
 
+    def reader(self, path: str | Path) -> ShardReader:
+        """A reader of one of this set's tars that verifies checksums and id ranges."""
+        return ShardReader(path, verify=True, id_limits=self.id_limits)
+
     def __iter__(self) -> Iterator[TokenizedEpisode]:
         for entry in self.shards:
-            reader = ShardReader(entry.path)
-            if len(reader) != entry.num_samples:  # a tar cut between samples still parses: count them
+            reader = self.reader(entry.path)
+            if len(reader) != entry.num_samples:
                 raise ShardFormatError(
                     f"{entry.path}: {len(reader)} samples, meta.json lists {entry.num_samples}"
                 )

@@ -11,20 +11,24 @@ pretokenizes into ``out_dir``::
         shards/human/ ...     MediaPipe hand keypoints: 7 episodes of 2-3 keyframes, no camera frames
         smoke.json            manifest (written last: its presence means the build is complete)
 
-The build is deterministic and resumable: finished parts are loaded, not refitted, and pretokenization resumes
-shard by shard. ``data_mixing/cpu_smoke.yaml`` mixes the two shard sets (its patterns are relative to ``shards/``).
+The build is deterministic and resumable: every part is written atomically (a killed build leaves a part complete
+or absent), finished parts are loaded, not refitted, and pretokenization resumes shard by shard (the VQ model
+fingerprints the same built in memory or loaded back from ``vqvae/``). ``data_mixing/cpu_smoke.yaml`` mixes the
+two shard sets (its patterns are relative to ``shards/``).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from omnisat_train.atomic import atomic_directory
 from omnisat_train.embodiment import EmbodimentSpec, load_embodiment_specs
 from omnisat_train.pretokenize import Tokenizers, pretokenize, read_spec_episodes
 from omnisat_train.shards import atomic_write_json
@@ -35,7 +39,8 @@ SMOKE_SPECS = SMOKE_DATA_DIR / "embodiments.yaml"
 MANIFEST = "smoke.json"
 #: Bump when the build changes what it produces: an old out_dir is then rebuilt instead of reused.
 #: 2: batch-independent OmniSAT encode (a few near-tie codes differ from version 1's shards).
-SMOKE_VERSION = 2
+#: 3: shard format 2 (member checksums, id ranges in meta.json) and a path-independent VQ fingerprint.
+SMOKE_VERSION = 3
 #: Written when a build starts: a partial build of another version is cleared, not resumed.
 BUILDING = "building.json"
 #: Everything a build writes under out_dir (``tokenized/`` holds the shards made with other action tokenizers).
@@ -97,7 +102,8 @@ def _load_or_build_text_tokenizer(
         return PreTrainedTokenizerFast.from_pretrained(path)
     texts = [e.instruction for name in specs for e in episodes[name] if getattr(e, "instruction", None)]
     tok = train_instruction_tokenizer(texts, vocab_size=384, codebook_size=codebook_size)
-    tok.save_pretrained(path)
+    with atomic_directory(path) as tmp:
+        tok.save_pretrained(tmp)
     return tok
 
 
@@ -109,7 +115,8 @@ def _load_or_build_vqvae(path: Path):
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(SEED)
         model = Emu3VQVAE(tiny_vqvae_config()).eval()
-    model.save_pretrained(path)
+    with atomic_directory(path) as tmp:
+        model.save_pretrained(tmp)
     return model
 
 
@@ -131,18 +138,32 @@ def _load_or_fit_action_tokenizer(path: Path, specs: dict[str, EmbodimentSpec], 
 def load_smoke_artifacts(out_dir: str | Path) -> SmokeArtifacts | None:
     """The artifacts of a complete build in ``out_dir`` (None when absent, incomplete or from another version)."""
     manifest = Path(out_dir) / MANIFEST
-    if not manifest.is_file():
+    if _version_mark(manifest) != SMOKE_VERSION:
         return None
-    d = json.loads(manifest.read_text())
-    if d.get("version") != SMOKE_VERSION:
-        return None
-    a, root = d["artifacts"], Path(out_dir).resolve()
+    root = Path(out_dir).resolve()
     # Paths are stored relative to out_dir, so a moved or copied build stays usable.
-    return SmokeArtifacts(
-        root=root, shards=root / a["shards"], text_tokenizer=root / a["text_tokenizer"], vqvae=root / a["vqvae"],
-        action_tokenizer=root / a["action_tokenizer"], action_tokenizer_hash=a["action_tokenizer_hash"],
-        embodiments=tuple(a["embodiments"]),
-    )  # fmt: skip
+    try:
+        a = json.loads(manifest.read_text())["artifacts"]
+        return SmokeArtifacts(
+            root=root, shards=root / a["shards"], text_tokenizer=root / a["text_tokenizer"],
+            vqvae=root / a["vqvae"], action_tokenizer=root / a["action_tokenizer"],
+            action_tokenizer_hash=a["action_tokenizer_hash"], embodiments=tuple(a["embodiments"]),
+        )  # fmt: skip
+    except (KeyError, TypeError) as e:
+        log.warning("%s: manifest lacks %s; rebuilding", manifest, e)
+        return None
+
+
+def _version_mark(path: Path) -> int | None:
+    """The ``version`` of a manifest or building mark; None when absent or unreadable (a cache: rebuilt)."""
+    if not path.is_file():
+        return None
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        log.warning("%s: unreadable (%s); treating the build as unknown", path, e)
+        return None
+    return d.get("version") if isinstance(d, dict) else None
 
 
 def build_smoke_shards(
@@ -159,6 +180,9 @@ def build_smoke_shards(
         raise FileNotFoundError(f"bundled smoke data not found at {SMOKE_DATA_DIR} (needs a repo checkout)")
     out.mkdir(parents=True, exist_ok=True)
     _clear_other_version(out)
+    for part in _PATH_FIELDS[1:]:  # temp dirs of an atomic part write that a SIGKILL interrupted
+        for stale in out.glob(f".{part}.*"):
+            shutil.rmtree(stale, ignore_errors=True)
     atomic_write_json(out / BUILDING, {"version": SMOKE_VERSION})
     specs = load_embodiment_specs(SMOKE_SPECS)
     episodes = {name: read_spec_episodes(spec) for name, spec in specs.items()}
@@ -187,14 +211,17 @@ def _clear_other_version(out: Path) -> None:
     """Remove the parts of a build made by another smoke version (complete or not), or by an unknown one (parts
     without a version mark); a same-version partial build is kept and resumed. Only the names a build writes are
     touched."""
-    import shutil
-
-    marks = [json.loads(f.read_text()).get("version") for f in (out / MANIFEST, out / BUILDING) if f.is_file()]
+    marks = [_version_mark(f) for f in (out / MANIFEST, out / BUILDING) if f.is_file()]
     if marks and all(v == SMOKE_VERSION for v in marks):
         return
     if not marks and not any((out / name).exists() for name in _BUILD_PARTS):
         return  # an empty (or unrelated) directory
-    log.warning("%s: smoke build of version %s, this is version %d: rebuilding", out, marks or "unknown", SMOKE_VERSION)
+    log.warning(
+        "%s: smoke build of version %s, this is version %d: rebuilding",
+        out,
+        marks or "unknown",
+        SMOKE_VERSION,
+    )
     for name in _BUILD_PARTS:
         path = out / name
         if path.is_dir():

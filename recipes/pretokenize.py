@@ -7,8 +7,10 @@
     accelerate launch --num_processes 8 recipes/pretokenize.py --specs my_embodiments.yaml --out /data/shards \
         --action-tokenizer omnisat-tok/ --text-tokenizer emu3-tokenizer/ --vqvae emu3-vq/
 
-Outputs per embodiment: ``shard-*.tar`` + journal ``shard-*.json``, ``meta.json``, ``norm_stats.json``,
-``report.json`` (skipped episodes and why). See ``omnisat_train/pretokenize.py``.
+Outputs per embodiment: ``shard-*.tar`` + journal ``shard-*.json`` (the shard index: keys, token counts, a CRC-32
+per member that every read verifies), ``meta.json`` (with the VQ codebook, action and text vocab sizes the reader
+range-checks and training takes its visual codebook from), ``norm_stats.json``, ``report.json`` (skipped episodes
+and why). See ``omnisat_train/pretokenize.py``.
 """
 
 import argparse

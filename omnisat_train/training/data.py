@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from omnisat_train.mixing import Mixture, SourceIndex, load_mixture
+from omnisat_train.mixing import Mixture, SourceIndex, load_mixture, vq_codebook_size
 from omnisat_train.records import TokenizedEpisode
-from omnisat_train.shards import ShardFormatError, ShardSet, atomic_write_json
+from omnisat_train.shards import ShardFormatError, ShardSet, atomic_write_json, read_journal
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +84,7 @@ class RunData:
     text_tokenizer: Any
     """HF text tokenizer of the instructions (ids = the model's base vocabulary)."""
     codebook_size: int
-    """VQ codes per image token grid (the model's visual tokens)."""
+    """VQ codes per image token grid (the model's visual tokens): the size recorded with the shards."""
     norm_stats: dict[str, Path] = field(default_factory=dict)
     """Per embodiment, the dataset's ``norm_stats.json`` (copied into every checkpoint)."""
 
@@ -124,7 +124,13 @@ def prepare_data(
         from omnisat_train.vision import EMU3_CODEBOOK_SIZE
 
         root, text_dir = Path(shard_dir), Path(text_tokenizer_path)
-        codebook = codebook_size or EMU3_CODEBOOK_SIZE
+        # The VQ model's size, recorded in meta.json at pretokenization; Emu3's only when no set holds images.
+        recorded = vq_codebook_size(mix, root)
+        if codebook_size and recorded and codebook_size != recorded:
+            raise ValueError(
+                f"codebook_size={codebook_size}, but the shards hold codes of a {recorded}-code VQ model"
+            )
+        codebook = codebook_size or recorded or EMU3_CODEBOOK_SIZE
     norm_stats = {}
     for src in mix.sources:
         for p in sorted(Path(root).glob(src.shards)):
@@ -223,7 +229,7 @@ def holdout_key(embodiment: str, episode_id: str) -> str:
 def _journal_entries(reader: Any) -> list[dict[str, Any]] | None:
     """The per-episode entries of a shard's journal (``shard-*.json``, written with every tar), None without one."""
     journal = reader.path.with_suffix(".json")
-    return json.loads(journal.read_text()).get("episodes") if journal.is_file() else None
+    return read_journal(journal)["episodes"] if journal.is_file() else None
 
 
 def source_episode_ids(source: SourceIndex) -> list[str]:
@@ -312,7 +318,9 @@ def estimate_steps_per_epoch(
             entries = _journal_entries(reader)
             if entries is None:
                 journal = reader.path.with_suffix(".json")
-                raise ShardFormatError(f"{journal}: no shard journal with an episode list (needed for the epoch length)")
+                raise ShardFormatError(
+                    f"{journal}: no shard journal with an episode list (needed for the epoch length)"
+                )
             nv = views[reader.path.parent]
             for e in entries:
                 if (s, i) not in held_idx:

@@ -120,7 +120,7 @@ def test_shard_set_checks(smoke, tmp_path):
     data, (_, members) = tar.read_bytes(), reader.index[2]
     cut_between = min(offset for offset, _ in members.values()) - 512  # before sample 2's first header
     tar.write_bytes(data[:cut_between])
-    with pytest.raises(ShardFormatError, match=r"2 samples, meta\.json lists 4"):
+    with pytest.raises(ShardFormatError, match=r"2 samples, its journal shard-000000\.json lists 4"):
         list(ShardSet.open(tmp_path / "robot"))
     tar.write_bytes(data[: cut_between + 700])
     with pytest.raises(ShardFormatError, match="truncated inside member"):
