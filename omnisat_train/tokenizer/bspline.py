@@ -4,6 +4,14 @@ Clamped uniform knots (the first/last knot repeated p+1 times, so the curve star
 control point), basis evaluated with Cox-de Boor on normalized time ``linspace(0, 1, T)``, ridge least squares
 ``(BᵀB + λI) c = Bᵀy`` solved once per (T, N, degree, λ) through a Cholesky factor. The solve is folded into a
 cached projection ``P = (BᵀB + λI)⁻¹ Bᵀ`` so fitting a batch is one matmul.
+
+A piecewise-constant (degree-0) spline with more segments than the chunk has steps (T < N) leaves segments that no
+step falls in; the ridge fit sets them to 0, a control-point vector no codebook was trained on (OmniSAT's default
+gripper, N = 30 segments, quantized a 10-step chunk to the zero code: gripper 0.0 on every step). With
+``resample_short=True`` such a chunk is resampled onto the spline's own N-step grid first (nearest step: a binary
+gripper stays binary) and a horizon H < N is read back from that grid, so every segment holds a real value and a
+chunk decoded at its own length gets its steps back exactly (step h -> grid point round(h (N-1)/(H-1)) -> step h).
+Both are folded into the cached matrices: fitting and evaluating stay one matmul.
 """
 
 from __future__ import annotations
@@ -59,6 +67,13 @@ def basis_matrix(num_steps: int, num_ctrl: int, degree: int) -> np.ndarray:
     return b
 
 
+def grid_index(num_steps: int, grid: int) -> np.ndarray:
+    """For each of ``grid`` evenly spaced times on [0, 1], the nearest of ``num_steps`` evenly spaced steps."""
+    if grid == 1:
+        return np.zeros(1, dtype=np.int64)
+    return np.rint(np.arange(grid) * ((num_steps - 1) / (grid - 1))).astype(np.int64)
+
+
 @lru_cache(maxsize=256)
 def _projection(num_steps: int, num_ctrl: int, degree: int, ridge: float) -> np.ndarray:
     """``[N, T]`` ridge projection via the Cholesky factor of ``BᵀB + λI`` (cached per key)."""
@@ -73,30 +88,51 @@ def _projection(num_steps: int, num_ctrl: int, degree: int, ridge: float) -> np.
 class BSpline:
     """One spline family (N control points, degree p, ridge λ); batched over chunks and DoFs, CPU or GPU."""
 
-    def __init__(self, num_ctrl: int, degree: int, ridge: float = 1e-3) -> None:
+    def __init__(
+        self, num_ctrl: int, degree: int, ridge: float = 1e-3, *, resample_short: bool = False
+    ) -> None:
         clamped_uniform_knots(num_ctrl, degree)  # validates
         if ridge < 0:
             raise ValueError(f"ridge must be >= 0, got {ridge}")
         self.num_ctrl, self.degree, self.ridge = int(num_ctrl), int(degree), float(ridge)
+        # Only a piecewise-constant spline has segments a short chunk can leave empty (see the module docstring).
+        self.resample_short = bool(resample_short) and self.degree == 0
         self._cache: dict[tuple, torch.Tensor] = {}
 
     def __repr__(self) -> str:
-        return f"BSpline(num_ctrl={self.num_ctrl}, degree={self.degree}, ridge={self.ridge})"
+        extra = ", resample_short=True" if self.resample_short else ""
+        return f"BSpline(num_ctrl={self.num_ctrl}, degree={self.degree}, ridge={self.ridge}{extra})"
+
+    def _on_grid(self, steps: int) -> bool:
+        """Whether ``steps`` steps go through the N-step grid (a short chunk of a resampling spline)."""
+        return self.resample_short and steps < self.num_ctrl
 
     def _get(self, kind: str, steps: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
         key = (kind, steps, device, dtype)
         if key not in self._cache:
-            if kind == "P":
-                m = self._projection(steps)
-            else:
-                m = basis_matrix(steps, self.num_ctrl, self.degree)
+            m = self._projection(steps) if kind == "P" else self._basis(steps)
             self._cache[key] = torch.as_tensor(m, dtype=dtype, device=device)
         return self._cache[key]
 
     def _projection(self, steps: int) -> np.ndarray:
+        """``[N, T]``: control points = this @ trajectory (through the N-step grid for a short resampled chunk)."""
+        if self._on_grid(steps):
+            # Grid point k takes step grid_index[k]: the selection matrix folded into the N-step projection.
+            n = self.num_ctrl
+            select = np.zeros((n, steps))
+            select[np.arange(n), grid_index(steps, n)] = 1.0
+            return _projection(n, n, self.degree, self.ridge) @ select
         if self.ridge == 0 and steps < self.num_ctrl:
             raise ValueError(f"T={steps} < N={self.num_ctrl} control points needs ridge > 0")
         return _projection(steps, self.num_ctrl, self.degree, self.ridge)
+
+    def _basis(self, steps: int) -> np.ndarray:
+        """``[T, N]``: trajectory = this @ control points (read back from the N-step grid for a short horizon)."""
+        if self._on_grid(steps):
+            # Step h reads grid point round(h (N-1)/(H-1)): the inverse of the fit's selection for T = H <= N.
+            n = self.num_ctrl
+            return basis_matrix(n, n, self.degree)[grid_index(n, steps)]
+        return basis_matrix(steps, self.num_ctrl, self.degree)
 
     def fit(self, y: torch.Tensor) -> torch.Tensor:
         """``[B, T, D]`` trajectories -> ``[B, D, N]`` control points."""

@@ -51,6 +51,11 @@ class OmniSATConfig:
     token count (robosuite 1.4e-2 vs 2.2e-2, MyoDM wrist 1.9e-3 vs 5.0e-3)."""
     ridge: float = 1e-3
     """Ridge λ of the least-squares spline fit."""
+    resample_short: bool = True
+    """A degree-0 group fits a chunk of T < N steps on its own N-step grid (each grid point takes the nearest step)
+    and reads a horizon H < N back from it, so every T >= 2 decodes its steps back. False is the plain ridge fit of
+    earlier versions, whose empty segments quantize to the zero code: the default 30-segment gripper decoded 10-step
+    chunks to 0.0 on every step (``bspline.py``)."""
     groups: dict[str, GroupConfig] = field(default_factory=_default_groups)
     """Per-group settings; groups not listed use :attr:`default_group`."""
     default_group: GroupConfig = GroupConfig()

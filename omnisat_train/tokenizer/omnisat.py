@@ -114,7 +114,9 @@ class OmniSATTokenizer:
         quantizers, encoders, decoders = {}, {}, {}
         for g in self.group_names:
             gc = config.group(g)
-            self.splines[g] = BSpline(gc.num_ctrl, gc.degree, config.ridge)
+            self.splines[g] = BSpline(
+                gc.num_ctrl, gc.degree, config.ridge, resample_short=config.resample_short
+            )
             quantizers[g] = ResidualVQ(
                 gc.num_ctrl,
                 gc.codebook_size,

@@ -112,3 +112,18 @@ def test_constant_dof_is_shifted_not_blown_up():
     np.testing.assert_allclose(st.normalize(np.array([[0.5, 3.5]], np.float32)), [[0.5, 0.5]])
     with pytest.raises(ValueError, match="non-finite"):
         RunningStats(2).update(np.array([[np.nan, 0.0]]))
+
+
+def test_bspline_degree0_short_chunks_go_through_the_grid():
+    """T < N steps: resampled onto the N-step grid, so every segment holds a step and T comes back exactly."""
+    s, plain = BSpline(30, 0, ridge=0.0, resample_short=True), BSpline(30, 0)
+    rng = np.random.default_rng(0)
+    for t in (2, 3, 7, 10, 15, 29):
+        y = torch.from_numpy(np.sign(rng.standard_normal((4, t, 2))))
+        ctrl = s.fit(y)
+        assert (ctrl.abs() == 1).all()  # no empty segment left at 0
+        np.testing.assert_array_equal(s.evaluate(ctrl, t), y)
+        assert (plain.fit(y) == 0).any()  # the plain ridge fit leaves empty segments at 0
+    y = torch.from_numpy(np.sign(rng.standard_normal((2, 45, 1))))
+    np.testing.assert_array_equal(s.fit(y), BSpline(30, 0, ridge=0.0).fit(y))  # T >= N: the plain fit
+    assert not BSpline(8, 3, resample_short=True).resample_short  # only a piecewise-constant spline resamples

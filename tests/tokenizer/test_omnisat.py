@@ -293,3 +293,49 @@ def test_residual_tolerance_shortens_streams(panda_episodes, panda_tok, panda_ch
     st = tok.stats["panda"]
     rec = tok.decode(tok.encode(panda_chunks, "panda"), 30, "panda")
     assert np.abs(st.normalize(rec) - st.normalize(panda_chunks)).mean() < 0.06
+
+
+@pytest.fixture(scope="module")
+def default_gripper_tok(panda_episodes) -> OmniSATTokenizer:
+    """The tiny preset with the default gripper (30 segments at chunk_len=30, one level) and the default residual
+    tolerance: the combination whose short chunks used to quantize to the zero code."""
+    base = preset("tiny")
+    cfg = dataclasses.replace(
+        base,
+        residual_tol=OmniSATConfig().residual_tol,
+        steps=10,
+        groups={**base.groups, "gripper": OmniSATConfig().groups["gripper"]},
+    )
+    return OmniSATTokenizer.fit(
+        panda_episodes, ActionLayout.single_arm(7), cfg, embodiment="panda", progress=False
+    )
+
+
+def test_default_gripper_decodes_every_chunk_length(default_gripper_tok, panda_episodes):
+    """Every T from 2 to 90, encoded and decoded at T: the gripper command (robosuite, -1 open / +1 closed) comes back
+    with the right sign on (nearly) every step. Short chunks go through the 30-step grid (``bspline.py``)."""
+    tok = default_gripper_tok
+    assert tok.config.group("gripper").num_ctrl == 30 and tok.config.resample_short
+    wrong = {}
+    for t in range(2, 91):
+        chunks = np.concatenate(
+            [np.stack([e[i : i + t] for i in range(0, len(e) - t, 9)]) for e in panda_episodes]
+        )
+        rec = tok.decode(tok.encode(chunks, "panda"), t, "panda")
+        wrong[t] = float((np.sign(rec[:, :, 6]) != chunks[:, :, 6]).mean())
+    # Measured: no wrong step for T <= 8, at most 0.4% (T = 90; 0.1% at the fitted T = 30, 2 steps at T = 10): the
+    # one-level 64-code gripper codebook's own limit on chunks with switches. Before: 100% wrong for T <= 12.
+    assert max(wrong.values()) < 0.01, {t: w for t, w in wrong.items() if w >= 0.01}
+    assert max(wrong[t] for t in range(2, 9)) == 0.0 and np.mean(list(wrong.values())) < 0.003
+    # The chunk length the tokenizer was fitted at keeps exactly the plain spline fit (same ids as before the fix).
+    plain = OmniSATTokenizer(
+        dataclasses.replace(tok.config, resample_short=False), tok.layouts, tok.stats, tok.bpe, tok.fit_report
+    )
+    plain.modules.load_state_dict(tok.modules.state_dict())
+    chunks = np.stack([panda_episodes[3][i : i + 30] for i in range(0, 1400, 10)])
+    assert plain.encode(chunks, "panda") == tok.encode(chunks, "panda")
+    # Without the grid, the failure this guards against: a 10-step chunk's 20 empty segments pull the gripper to the
+    # zero code, decoded as 0.0 (the mid-range) on every step.
+    short = chunks[:, :10]
+    assert (np.abs(plain.decode(plain.encode(short, "panda"), 10, "panda")[:, :, 6]) < 0.01).all()
+    assert (np.sign(tok.decode(tok.encode(short, "panda"), 10, "panda")[:, :, 6]) == short[:, :, 6]).all()
