@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from omnisat_train.baselines.common import BaselineTokenizer, fixed_length_bins
+from omnisat_train.tokenizer.base import range_violations
 from omnisat_train.tokenizer.bspline import BSpline
 from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
@@ -116,15 +117,13 @@ class BEASTTokenizer(BaselineTokenizer):
         width = self.hi - self.lo
         # Outside the fitted bounds by more than half a bin cannot be represented by the nearest bin.
         tol = width / (self.config.num_bins - 1) / 2
-        out = (ctrl < self.lo - tol) | (ctrl > self.hi + tol)
-        bad = out.reshape(len(ctrl), -1).any(axis=1)
-        reasons = [""] * len(ctrl)
-        for b in np.flatnonzero(bad):
-            d, n = np.argwhere(out[b])[0]
-            reasons[b] = (
-                f"{int(out[b].sum())} control points outside the fitted bounds "
-                f"(first: dof {int(self.coded[d])}, point {n}: {ctrl[b, d, n]:.4g} not in [{self.lo[d, n]:.4g}, {self.hi[d, n]:.4g}])"
-            )
+        bad, reasons = range_violations(
+            ctrl,
+            self.lo - tol,
+            self.hi + tol,
+            what="control points",
+            locate=lambda b, i: f"dof {self.coded[i[0]]}, control point {i[1]}",
+        )
         q = np.rint((np.clip(ctrl, self.lo, self.hi) - self.lo) / width * (self.config.num_bins - 1)).astype(
             np.int64
         )

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from omnisat_train.baselines.common import BaselineTokenizer, fixed_length_bins
+from omnisat_train.tokenizer.base import range_violations
 from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
 
@@ -41,14 +42,9 @@ class BinningTokenizer(BaselineTokenizer):
         return self.config.num_bins
 
     def _encode_norm(self, x: np.ndarray) -> tuple[list[list[int]], np.ndarray, list[str]]:
-        out = np.abs(x) > 1.0
-        bad = out.reshape(len(x), -1).any(axis=1)
-        reasons = [""] * len(x)
-        for b in np.flatnonzero(bad):
-            t, d = np.argwhere(out[b])[0]
-            reasons[b] = (
-                f"{int(out[b].sum())} values outside [-1, 1] (first: {x[b, t, d]:.4g} at step {t}, dof {int(self.coded[d])})"
-            )
+        bad, reasons = range_violations(
+            x, -1.0, 1.0, what="normalized values", locate=lambda b, i: f"step {i[0]}, dof {self.coded[i[1]]}"
+        )
         n = self.config.num_bins
         q = np.clip(np.floor((x.astype(np.float64) + 1.0) / 2.0 * n), 0, n - 1).astype(np.int64)
         return q.reshape(len(q), -1).tolist(), bad, reasons

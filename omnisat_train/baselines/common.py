@@ -15,7 +15,6 @@ import hashlib
 import json
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -27,9 +26,14 @@ from omnisat_train.episodes.episode import Episode, chunk_episodes
 from omnisat_train.tokenizer.base import (
     ChunkInput,
     DecodeResult,
+    EncodeReport,
     TokenizerInputError,
     as_chunk_batches,
     as_chunk_list,
+    as_horizon,
+    as_id_batch,
+    check_in_range,
+    id_lists,
 )
 from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
@@ -40,22 +44,6 @@ CONFIG_FILE = "tokenizer_config.json"
 STATE_FILE = "state.safetensors"
 
 FitData = Sequence[Episode] | Sequence[np.ndarray] | np.ndarray
-
-
-@dataclass
-class EncodeReport:
-    """Ids plus which chunks fell outside what the tokenizer can represent (and were clipped to fit)."""
-
-    ids: list[list[int]]
-    """Token ids per chunk, each in ``[0, vocab_size)``."""
-    clipped: np.ndarray
-    """``[B]`` bool: True where some value was outside the fitted range and was clipped before coding."""
-    reasons: list[str] = field(default_factory=list)
-    """Per chunk, what was clipped (empty string where nothing was)."""
-
-    @property
-    def clipped_fraction(self) -> float:
-        return float(self.clipped.mean()) if len(self.clipped) else 0.0
 
 
 def _fit_inputs(
@@ -225,11 +213,10 @@ class BaselineTokenizer:
     def packet_grammar(self, embodiment: str | None = None, horizon: int | None = None) -> PacketGrammar:
         """Which ids may come next at each position of a ``horizon``-step packet (constrained generation)."""
         self._check_embodiment(embodiment)
-        if horizon is None or int(horizon) < 1:
-            raise ValueError(f"{type(self).__name__}.packet_grammar needs the horizon (>= 1), got {horizon!r}")
-        if int(horizon) not in self._grammars:
-            self._grammars[int(horizon)] = self._grammar(int(horizon))
-        return self._grammars[int(horizon)]
+        horizon = as_horizon(horizon, f"{type(self).__name__}.packet_grammar needs the horizon")
+        if horizon not in self._grammars:
+            self._grammars[horizon] = self._grammar(horizon)
+        return self._grammars[horizon]
 
     def _grammar(self, horizon: int) -> PacketGrammar:
         raise NotImplementedError(f"{type(self).__name__} has no packet grammar")
@@ -273,12 +260,7 @@ class BaselineTokenizer:
         ``clip=True`` it is clipped to the range instead (see :meth:`encode_report` to know which).
         """
         rep = self.encode_report(chunks, embodiment)
-        if not clip and rep.clipped.any():
-            bad = np.flatnonzero(rep.clipped)
-            raise TokenizerInputError(
-                f"{len(bad)} of {len(rep.clipped)} chunks are outside the fitted range and cannot be represented "
-                f"exactly (first: chunk {bad[0]}: {rep.reasons[bad[0]]}); pass clip=True to clip them"
-            )
+        check_in_range(rep.clipped, rep.reasons, clip=clip)
         return rep.ids
 
     def decode(
@@ -291,23 +273,13 @@ class BaselineTokenizer:
         returns a :class:`DecodeResult` whose ``valid`` / ``repairs`` say which chunks were repaired.
         """
         self._check_embodiment(embodiment)
-        if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
-            raise TokenizerInputError(f"decode: horizon must be a positive integer, got {horizon!r}")
-        if isinstance(ids, str | bytes) or not isinstance(ids, Sequence | np.ndarray) or len(ids) == 0:
-            raise TokenizerInputError("decode: expected a non-empty list of id sequences")
-        seqs = []
-        for i, s in enumerate(ids):
-            arr = np.asarray(s)
-            if arr.ndim != 1 or (arr.size and not np.issubdtype(arr.dtype, np.integer)):
-                raise TokenizerInputError(
-                    f"decode: ids[{i}] must be a 1-D sequence of integers, got {arr.dtype} {arr.shape}"
-                )
-            seqs.append(arr.astype(np.int64).tolist())
-        x, valid, repairs = self._decode_norm(seqs, int(horizon), strict)
+        horizon = as_horizon(horizon)
+        seqs = id_lists(*as_id_batch(ids))
+        x, valid, repairs = self._decode_norm(seqs, horizon, strict)
         if strict and not valid.all():
             i = int(np.flatnonzero(~valid)[0])
             raise ValueError(f"decode: ids[{i}] is malformed: {repairs[i]} (pass strict=False to repair)")
-        full = np.zeros((len(seqs), int(horizon), self.layout.dim), dtype=np.float32)
+        full = np.zeros((len(seqs), horizon, self.layout.dim), dtype=np.float32)
         full[..., self.coded] = x
         actions = np.asarray(self.stats.denormalize(full), dtype=np.float32)
         if strict:

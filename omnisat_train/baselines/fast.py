@@ -21,6 +21,7 @@ import numpy as np
 from tokenizers import Tokenizer, models, trainers
 
 from omnisat_train.baselines.common import BaselineTokenizer
+from omnisat_train.tokenizer.base import range_violations
 from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
 
@@ -165,15 +166,15 @@ class FASTTokenizer(BaselineTokenizer):
     # --- encode / decode ------------------------------------------------------------------------------------------
     def _encode_norm(self, x: np.ndarray) -> tuple[list[list[int]], np.ndarray, list[str]]:
         q = self._ints(x)
-        low, high = q < self.min_token, q > self.max_token
-        bad = (low | high).any(axis=1)
-        reasons = [""] * len(q)
-        for b in np.flatnonzero(bad):
-            j = int(np.flatnonzero(low[b] | high[b])[0])
-            reasons[b] = (
-                f"{int((low[b] | high[b]).sum())} DCT coefficients outside the fitted range "
-                f"[{self.min_token}, {self.max_token}] (first: {int(q[b, j])} at stream position {j})"
-            )
+        t, dc = x.shape[1], x.shape[2]
+
+        def locate(b: int, i: tuple[int, ...]) -> str:
+            k, d = divmod(i[0], dc) if self.config.order != "dof" else divmod(i[0], t)[::-1]
+            return f"dof {self.coded[d]}, frequency {k} (stream position {i[0]})"
+
+        bad, reasons = range_violations(
+            q, self.min_token, self.max_token, what="rounded DCT coefficients", locate=locate
+        )
         q = np.clip(q, self.min_token, self.max_token)
         sym = q - self.min_token
         if self.config.word_split == "reference":

@@ -26,7 +26,7 @@ import numpy as np
 
 from omnisat_train.atomic import atomic_directory
 from omnisat_train.baselines.common import BaselineTokenizer
-from omnisat_train.tokenizer.base import ChunkInput, DecodeResult, TokenizerInputError
+from omnisat_train.tokenizer.base import ChunkInput, DecodeResult, TokenizerInputError, as_id_batch, id_lists
 from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
 from omnisat_train.tokenizer.normalize import NormStats
@@ -111,8 +111,8 @@ class PerEmbodimentTokenizer:
     ) -> np.ndarray | DecodeResult:
         """Ids of one embodiment -> ``[B, horizon, D]`` actions (the member's decode; ids shifted to its range)."""
         name, tok = self._member(embodiment)
-        off = self.offsets[name]
-        return tok.decode([[int(i) - off for i in seq] for seq in ids], horizon, strict=strict)
+        flat, lengths = as_id_batch(ids)  # integers only: int() would truncate 3.7 and parse "3"
+        return tok.decode(id_lists(flat - self.offsets[name], lengths), horizon, strict=strict)
 
     def packet_grammar(self, embodiment: str | None = None, horizon: int | None = None) -> PacketGrammar:
         """The member's packet grammar, in this tokenizer's id space (other members' ids never allowed)."""

@@ -108,7 +108,9 @@ class CodeBPE:
         lengths = np.bincount(row_of, weights=self.token_lengths[flat], minlength=len(ids))
         if (lengths != symbols.shape[1]).any():
             bad = int(np.argmax(lengths != symbols.shape[1]))
-            raise RuntimeError(f"BPE encode lost symbols in row {bad}: {lengths[bad]:.0f} != {symbols.shape[1]}")
+            raise RuntimeError(
+                f"BPE encode lost symbols in row {bad}: {lengths[bad]:.0f} != {symbols.shape[1]}"
+            )
         return ids
 
     def decode(self, ids: Sequence[Sequence[int]]) -> tuple[list[np.ndarray], np.ndarray]:
@@ -120,14 +122,20 @@ class CodeBPE:
         """Ids per row -> (all rows' symbols concatenated, symbols per row, out-of-range ids dropped per row)."""
         counts = np.fromiter(map(len, ids), dtype=np.int64, count=len(ids))
         flat = np.fromiter(chain.from_iterable(ids), dtype=np.int64, count=int(counts.sum()))
+        return self.decode_arrays(flat, counts)
+
+    def decode_arrays(
+        self, flat: np.ndarray, counts: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`decode_flat` of ids already flattened (``[N]`` int64) with ``counts[i]`` ids in row i."""
         bad = (flat < 0) | (flat >= self.vocab_size)
-        row_of = np.repeat(np.arange(len(ids)), counts)
-        n_bad = np.bincount(row_of[bad], minlength=len(ids))
+        row_of = np.repeat(np.arange(len(counts)), counts)
+        n_bad = np.bincount(row_of[bad], minlength=len(counts))
         flat, row_of = flat[~bad], row_of[~bad]
         sym_len = self.token_lengths[flat]
         # Ragged gather: output position j of token n reads token_symbols[token_starts[flat[n]] + j].
         out_start = np.cumsum(sym_len) - sym_len
         gather = np.arange(int(sym_len.sum())) + np.repeat(self.token_starts[flat] - out_start, sym_len)
         symbols = self.token_symbols[gather]
-        per_row = np.bincount(row_of, weights=sym_len, minlength=len(ids)).astype(np.int64)
+        per_row = np.bincount(row_of, weights=sym_len, minlength=len(counts)).astype(np.int64)
         return symbols, per_row, n_bad

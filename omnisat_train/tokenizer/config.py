@@ -61,6 +61,15 @@ class OmniSATConfig:
     default_group: GroupConfig = GroupConfig()
     """Settings for groups not in :attr:`groups` (e.g. ``fingers``)."""
 
+    # --- encodable range ---
+    encode_margin: float = 2.0
+    """How far beyond the robust range [-1, 1] (normalized units: the 1st/99th training percentiles) encode
+    accepts a value; the fitted min/max widen it where they lie further out. Beyond, encode raises or clips
+    (``clip=True``). 2.0 (|x| <= 3: the percentile range widened by its own width on each side) keeps real held-out
+    episodes encodable (bundled Bridge: up to |x| = 2.07) while the error is still bounded: robosuite, default
+    config, relative MAE 8.8% in range, 9.2% for chunks peaking at |x| = 2, 17% at 3, then 33% at 5 and 94% at 100x
+    (silent before)."""
+
     # --- residual VQ ---
     num_levels: int = 8
     """Residual levels L per group."""
@@ -147,6 +156,8 @@ class OmniSATConfig:
             raise ValueError(f"symbol_map must be 'group' or 'group_level', got {self.symbol_map!r}")
         if self.encoder not in ("identity", "mlp"):
             raise ValueError(f"encoder must be 'identity' or 'mlp', got {self.encoder!r}")
+        if not self.encode_margin >= 0:
+            raise ValueError(f"encode_margin must be >= 0, got {self.encode_margin}")
         if self.residual_tol is not None and self.residual_tol <= 0:
             raise ValueError(f"residual_tol must be > 0 or None, got {self.residual_tol}")
         if not 0 <= self.layer_dropout < 1:

@@ -4,6 +4,10 @@
 >>> ids = tok.encode(chunks, embodiment="panda")           # list[list[int]], ids in [0, tok.vocab_size)
 >>> actions = tok.decode(ids, horizon=30, embodiment="panda")   # [B, 30, 7] in original units
 >>> tok.save_pretrained("omnisat-panda"); OmniSATTokenizer.from_pretrained("omnisat-panda")
+
+Encode accepts values up to ``config.encode_margin`` normalized units beyond the robust range [-1, 1] (or within the
+fitted min/max, whichever is wider); a chunk beyond raises naming chunk, step, DoF and value, or with ``clip=True``
+is clipped there and reported (:meth:`OmniSATTokenizer.encode_report`), the contract the baselines follow too.
 """
 
 from __future__ import annotations
@@ -23,7 +27,17 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from ..atomic import atomic_directory
-from .base import ChunkInput, DecodeResult, TokenizerInputError, as_chunk_batches, as_chunk_list
+from .base import (
+    ChunkInput,
+    DecodeResult,
+    EncodeReport,
+    as_chunk_batches,
+    as_chunk_list,
+    as_horizon,
+    as_id_batch,
+    check_in_range,
+    range_violations,
+)
 from .bpe import CodeBPE
 from .bspline import BSpline
 from .config import OmniSATConfig
@@ -156,6 +170,7 @@ class OmniSATTokenizer:
         self.fit_report = fit_report or {}
         self._hash: str | None = None
         self._grammars: dict[str, PacketGrammar] = {}
+        self._limits: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
     # -- basic properties -----------------------------------------------------------------------------------
     def symbol_offset(self, group: str, level: int) -> int:
@@ -213,15 +228,56 @@ class OmniSATTokenizer:
         return self.quantizers[self.group_names[0]].codebooks.device
 
     # -- the pipeline, stage by stage -----------------------------------------------------------------------
+    def encodable_range(self, embodiment: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Per DoF, the normalized values encode accepts: ``[-1 - m, 1 + m]`` (``m = config.encode_margin``),
+        widened to the fitted min/max where those lie further out; ignored dims are unbounded. ``[D]`` each."""
+        emb = self._embodiment(embodiment)
+        if emb not in self._limits:
+            st, lay, m = self.stats[emb], self.layouts[emb], self.config.encode_margin
+            # float32 like the chunks, so a training extreme normalizes to exactly its limit.
+            lo = np.minimum(-1.0 - m, st.normalize(st.min.astype(np.float32)))
+            hi = np.maximum(1.0 + m, st.normalize(st.max.astype(np.float32)))
+            free = np.ones(lay.dim, dtype=bool)
+            free[list(lay.coded_dims)] = False
+            self._limits[emb] = (
+                np.where(free, -np.inf, lo).astype(np.float32),
+                np.where(free, np.inf, hi).astype(np.float32),
+            )
+        return self._limits[emb]
+
     def _normalized_batches(
-        self, chunks: ChunkInput, embodiment: str
-    ) -> list[tuple[np.ndarray, torch.Tensor]]:
-        """Validate, normalize and group chunks by length: [(row indices, [b, T, D] tensor)]."""
+        self, chunks: ChunkInput, embodiment: str, clip: bool | None = False
+    ) -> tuple[list[tuple[np.ndarray, torch.Tensor]], np.ndarray, list[str]]:
+        """Validate, normalize, range-check and group chunks by length: ([(row indices, [b, T, D] tensor)], [B]
+        out of range, reasons). Out-of-range chunks raise (``clip=False``), are clipped (``True``) or left as they
+        are (``None``: measurement only)."""
         lay, st = self.layouts[embodiment], self.stats[embodiment]
+        lo, hi = self.encodable_range(embodiment)
+        batches = as_chunk_batches(chunks, lay.dim)
+        n = sum(len(rows) for rows, _ in batches)
+        clipped, reasons = np.zeros(n, dtype=bool), [""] * n
         out = []
-        for rows, x in as_chunk_batches(chunks, lay.dim):
-            out.append((rows, torch.from_numpy(st.normalize(x)).to(self.device)))
-        return out
+        for rows, x in batches:
+            xn = st.normalize(x)
+            bad, why = range_violations(
+                xn,
+                lo,
+                hi,
+                what="normalized values",
+                locate=lambda b, i, x=x: (
+                    f"step {i[0]}, dof {i[1]} = {float(x[b][i]):.4g} in original units, normalized"
+                ),
+            )
+            if bad.any():
+                clipped[rows] = bad
+                for r in np.flatnonzero(bad):
+                    reasons[rows[r]] = why[r]
+                if clip:
+                    xn = np.clip(xn, lo, hi)
+            out.append((rows, torch.from_numpy(xn).to(self.device)))
+        if clip is not None:
+            check_in_range(clipped, reasons, clip=clip)
+        return out, clipped, reasons
 
     def control_points(self, x_norm: torch.Tensor, embodiment: str) -> dict[str, torch.Tensor]:
         """Normalized ``[B, T, D]`` -> per group ``[B, |g|, N]`` control points (the consistency encoding)."""
@@ -255,23 +311,42 @@ class OmniSATTokenizer:
         return x
 
     # -- public encode / decode -----------------------------------------------------------------------------
-    def encode_codes(self, chunks: ChunkInput, embodiment: str | None = None) -> np.ndarray:
-        """Chunks -> RVQ codes before BPE, ``[B, S]`` in stream order (group-local indices)."""
-        emb = self._embodiment(embodiment)
-        parts = self._normalized_batches(chunks, emb)
-        out = np.zeros((sum(len(r) for r, _ in parts), self._streams[emb].length), dtype=np.int64)
+    def _encode_codes(
+        self, chunks: ChunkInput, emb: str, clip: bool
+    ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        parts, clipped, reasons = self._normalized_batches(chunks, emb, clip)
+        out = np.zeros((len(clipped), self._streams[emb].length), dtype=np.int64)
         for rows, x in parts:
             out[rows] = self._codes(x, emb)
-        return out
+        return out, clipped, reasons
+
+    def encode_codes(
+        self, chunks: ChunkInput, embodiment: str | None = None, *, clip: bool = False
+    ) -> np.ndarray:
+        """Chunks -> RVQ codes before BPE, ``[B, S]`` in stream order (group-local indices). Range: as encode."""
+        return self._encode_codes(chunks, self._embodiment(embodiment), clip)[0]
 
     def codes_to_symbols(self, codes: np.ndarray, embodiment: str | None = None) -> np.ndarray:
         return codes + self._streams[self._embodiment(embodiment)].lo[None]
 
-    def encode(self, chunks: ChunkInput, embodiment: str | None = None) -> list[list[int]]:
-        """Chunks ``[B, T, D]`` (or a list of ``[T_i, D]``, any T >= 2) in original units -> token ids per chunk."""
+    def encode_report(self, chunks: ChunkInput, embodiment: str | None = None) -> EncodeReport:
+        """Encode, clipping out-of-range values, and say which chunks were clipped (benchmarks, audits)."""
         self._require_bpe()
         emb = self._embodiment(embodiment)
-        return self.bpe.encode(self.codes_to_symbols(self.encode_codes(chunks, emb), emb))
+        codes, clipped, reasons = self._encode_codes(chunks, emb, clip=True)
+        return EncodeReport(self.bpe.encode(self.codes_to_symbols(codes, emb)), clipped, reasons)
+
+    def encode(
+        self, chunks: ChunkInput, embodiment: str | None = None, *, clip: bool = False
+    ) -> list[list[int]]:
+        """Chunks ``[B, T, D]`` (or a list of ``[T_i, D]``, any T >= 2) in original units -> token ids per chunk.
+
+        A chunk with a value beyond :meth:`encodable_range` raises :class:`TokenizerInputError` naming the chunk,
+        step, DoF and value; ``clip=True`` clips it to the range instead (:meth:`encode_report` says which).
+        """
+        self._require_bpe()
+        emb = self._embodiment(embodiment)
+        return self.bpe.encode(self.codes_to_symbols(self._encode_codes(chunks, emb, clip)[0], emb))
 
     def decode(
         self,
@@ -282,36 +357,37 @@ class OmniSATTokenizer:
     ) -> np.ndarray | DecodeResult:
         """Token ids per chunk -> ``[B, horizon, D]`` actions in original units.
 
-        ``strict=True`` raises ``ValueError`` on any malformed sequence (out-of-range id, wrong code count, a code
-        in the wrong position). ``strict=False`` returns a :class:`DecodeResult`: missing codes decode coarsely
-        (their levels contribute nothing), extra codes are dropped, and each repaired chunk is flagged.
+        Ids must be integers (a list of sequences or a 2-D integer array) and ``horizon`` a positive int: anything
+        else raises :class:`TokenizerInputError` in both modes. ``strict=True`` raises ``ValueError`` on any
+        malformed sequence (out-of-range id, wrong code count, a code in the wrong position). ``strict=False``
+        returns a :class:`DecodeResult`: missing codes decode coarsely (their levels contribute nothing), extra
+        codes are dropped, and each repaired chunk is flagged.
         """
         self._require_bpe()
         emb = self._embodiment(embodiment)
-        if isinstance(ids, np.ndarray | torch.Tensor):
-            ids = ids.tolist()
-        if int(horizon) < 1:
-            raise ValueError(f"horizon must be >= 1, got {horizon}")
-        if len(ids) == 0:
-            raise TokenizerInputError("decode: empty input (no id sequences)")
-        codes, repairs = self._symbols_to_codes(ids, emb)
+        horizon = as_horizon(horizon)
+        flat, lengths = as_id_batch(ids)
+        codes, repairs = self._symbols_to_codes(flat, lengths, emb)
         if strict and any(repairs):
             i = next(i for i, r in enumerate(repairs) if r)
             raise ValueError(
                 f"decode: chunk {i} is malformed: {repairs[i]} (use strict=False for a repaired decode)"
             )
-        x = self._reconstruct(codes, emb, int(horizon))
+        x = self._reconstruct(codes, emb, horizon)
         actions = self.stats[emb].denormalize(x.cpu().numpy()).astype(np.float32)
         if strict:
             return actions
         return DecodeResult(actions=actions, valid=np.array([not r for r in repairs]), repairs=repairs)
 
-    def _symbols_to_codes(self, ids: Sequence[Sequence[int]], emb: str) -> tuple[np.ndarray, list[str]]:
+    def _symbols_to_codes(
+        self, ids: np.ndarray, counts: np.ndarray, emb: str
+    ) -> tuple[np.ndarray, list[str]]:
+        """Flat ids + ids per chunk -> stream-ordered codes ``[B, S]`` (-1 = missing) and per-chunk repairs."""
         stream = self._streams[emb]
-        flat, lengths, n_bad = self.bpe.decode_flat(ids)
+        flat, lengths, n_bad = self.bpe.decode_arrays(ids, counts)
         starts = np.cumsum(lengths) - lengths
-        codes = np.full((len(ids), stream.length), -1, dtype=np.int64)
-        repairs = [""] * len(ids)
+        codes = np.full((len(counts), stream.length), -1, dtype=np.int64)
+        repairs = [""] * len(counts)
         ok_len = (lengths == stream.length) & (n_bad == 0)
         if ok_len.any():  # fast path: well-formed lengths, check every symbol's range at once
             rows = np.flatnonzero(ok_len)
@@ -348,7 +424,7 @@ class OmniSATTokenizer:
         lay = self.layouts[emb]
         items = as_chunk_list(chunks, lay.dim)
         out: list[np.ndarray] = [None] * len(items)  # type: ignore[list-item]
-        for rows, x in self._normalized_batches(items, emb):
+        for rows, x in self._normalized_batches(items, emb, clip=None)[0]:
             h = horizon or x.shape[1]
             y = torch.zeros(len(x), h, lay.dim, device=x.device)
             for g, ctrl in self.control_points(x, emb).items():
@@ -363,7 +439,8 @@ class OmniSATTokenizer:
         emb = self._embodiment(embodiment)
         lay, st = self.layouts[emb], self.stats[emb]
         items = as_chunk_list(chunks, lay.dim)
-        ids = self.encode(items, emb)
+        report = self.encode_report(items, emb)  # measurement: out-of-range chunks are clipped and counted
+        ids = report.ids
         rec, fit, lengths = [], [], np.array([len(i) for i in ids])
         by_len: dict[int, list[int]] = {}
         for i, c in enumerate(items):
@@ -392,6 +469,7 @@ class OmniSATTokenizer:
             "max_err_norm": float(err_n.max()),
             "fit_mae_norm": float(np.abs(xfn - xn)[:, coded].mean()),
             "outside_fraction": float((np.abs(xn[:, coded]) > 1).mean()),
+            "clipped_fraction": report.clipped_fraction,
             "group_mae_norm": {g: float(np.abs(xrn - xn)[:, list(d)].mean()) for g, d in lay.groups.items()},
             "group_mae_orig": {g: float(np.abs(xr - x)[:, list(d)].mean()) for g, d in lay.groups.items()},
         }
@@ -403,7 +481,7 @@ class OmniSATTokenizer:
     ) -> dict[str, list[dict[str, float]]]:
         """Per group and level: fraction of codes used and perplexity on these chunks."""
         emb = self._embodiment(embodiment)
-        codes = self.encode_codes(chunks, emb)
+        codes = self.encode_codes(chunks, emb, clip=True)
         stream = self._streams[emb]
         return {
             g: self.quantizers[g].usage(

@@ -84,3 +84,17 @@ def test_packet_grammar_accepts_real_packets_and_only_strict_decodable_ones(cls,
         tok.decode([seq], 10, "hand", strict=True)  # raises on a malformed packet
     with pytest.raises(ValueError, match="needs the horizon"):
         tok.members["hand"].packet_grammar("hand")
+
+
+def test_decode_takes_integer_ids_only():
+    """The ids are shifted into the member's range after the integer check, never through int() (3.7 -> 3)."""
+    tok = _fit(FASTTokenizer, shared=False)
+    ids = tok.encode(np.stack(_walks(2, 10, 4, 2)), embodiment="hand")
+    for bad in ([[float(i) for i in ids[0]]], [[str(i) for i in ids[0]]], [[True]]):
+        with pytest.raises(TokenizerInputError, match=r"ids\[0\] must be a 1-D sequence of integers"):
+            tok.decode(bad, 10, "hand", strict=False)
+    with pytest.raises(TokenizerInputError, match="horizon must be a positive integer"):
+        tok.decode(ids, 10.0, "hand")
+    np.testing.assert_array_equal(
+        tok.decode(np.asarray(ids[:1]), 10, "hand"), tok.decode(ids[:1], 10, "hand")
+    )
