@@ -47,6 +47,7 @@ class BEASTTokenizer(BaselineTokenizer):
 
     kind = "beast"
     config_cls = BEASTConfig
+    state_keys = ("lo", "hi")
 
     def _setup(self) -> None:
         c = self.config

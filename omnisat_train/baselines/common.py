@@ -19,10 +19,11 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
-from safetensors.numpy import load_file, save_file
+from safetensors.numpy import save_file
 
 from omnisat_train.atomic import atomic_directory
 from omnisat_train.episodes.episode import Episode, chunk_episodes
+from omnisat_train.tokenizer.artifacts import TokenizerFileError, malformed, read_json, read_safetensors
 from omnisat_train.tokenizer.base import (
     ChunkInput,
     DecodeResult,
@@ -123,6 +124,8 @@ class BaselineTokenizer:
 
     kind: ClassVar[str] = ""
     config_cls: ClassVar[type]
+    state_keys: ClassVar[tuple[str, ...]] = ()
+    """Arrays ``state.safetensors`` must hold (checked on load, so a damaged file is named, not a KeyError)."""
 
     def __init__(
         self,
@@ -318,29 +321,32 @@ class BaselineTokenizer:
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike):
+        """Load a directory written by :meth:`save_pretrained`; a missing, corrupt or malformed file is named
+        (``FileNotFoundError`` / :class:`~omnisat_train.tokenizer.artifacts.TokenizerFileError`)."""
         path = Path(path)
-        cfg_path = path / CONFIG_FILE
+        cfg_path, state_path = path / CONFIG_FILE, path / STATE_FILE
         if not cfg_path.is_file():
-            raise ValueError(f"{path}: no {CONFIG_FILE}")
-        try:
-            cfg = json.loads(cfg_path.read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{cfg_path}: invalid json ({e})") from e
+            raise FileNotFoundError(f"{path}: no {CONFIG_FILE} (not a saved {cls.kind} tokenizer)")
+        cfg = read_json(cfg_path)
         if cfg.get("kind") != cls.kind:
-            raise ValueError(f"{path}: a {cfg.get('kind')!r} tokenizer, not {cls.kind!r}")
+            raise ValueError(f"{cfg_path}: a {cfg.get('kind')!r} tokenizer, not {cls.kind!r}")
         if cfg.get("format_version") != FORMAT_VERSION:
             raise ValueError(
-                f"{path}: format_version {cfg.get('format_version')} (this code reads {FORMAT_VERSION})"
+                f"{cfg_path}: format_version {cfg.get('format_version')} (this code reads {FORMAT_VERSION})"
             )
-        state = load_file(str(path / STATE_FILE)) if (path / STATE_FILE).is_file() else {}
-        tok = cls(
-            cls.config_cls(**cfg["config"]),
-            ActionLayout.from_dict(cfg["layout"]),
-            cfg["embodiment"],
-            NormStats.from_dict(cfg["norm_stats"]),
-            state,
-            cfg["extra"],
-        )
+        state = read_safetensors(state_path, "np")
+        missing = [k for k in cls.state_keys if k not in state]
+        if missing:
+            raise TokenizerFileError(f"{state_path}: lacks the arrays {missing}")
+        with malformed(cfg_path, f"{cls.kind} tokenizer config"):
+            tok = cls(
+                cls.config_cls(**cfg["config"]),
+                ActionLayout.from_dict(cfg["layout"]),
+                cfg["embodiment"],
+                NormStats.from_dict(cfg["norm_stats"]),
+                state,
+                cfg["extra"],
+            )
         if tok.content_hash != cfg.get("content_hash"):
             raise ValueError(f"{path}: content hash mismatch (files modified or corrupt)")
         return tok

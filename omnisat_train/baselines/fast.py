@@ -149,7 +149,10 @@ class FASTTokenizer(BaselineTokenizer):
     def _setup(self) -> None:
         self.min_token = int(self.extra["min_token"])
         self.max_token = int(self.extra["max_token"])
-        self.bpe = Tokenizer.from_str(json.dumps(self.extra["bpe"]))
+        try:
+            self.bpe = Tokenizer.from_str(json.dumps(self.extra["bpe"]))
+        except Exception as e:  # the Rust parser raises a bare Exception
+            raise ValueError(f"FAST: the stored BPE model does not parse ({e})") from e
         vocab = self.bpe.get_vocab()
         self._id_symbols: list[np.ndarray] = [np.zeros(0, np.int64)] * len(vocab)
         for tok, i in vocab.items():

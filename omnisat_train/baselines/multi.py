@@ -26,6 +26,7 @@ import numpy as np
 
 from omnisat_train.atomic import atomic_directory
 from omnisat_train.baselines.common import BaselineTokenizer
+from omnisat_train.tokenizer.artifacts import TokenizerFileError, malformed, read_json, require_keys
 from omnisat_train.tokenizer.base import ChunkInput, DecodeResult, TokenizerInputError, as_id_batch, id_lists
 from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
@@ -151,18 +152,20 @@ class PerEmbodimentTokenizer:
         path = Path(path)
         cfg_path = path / CONFIG_FILE
         if not cfg_path.is_file():
-            raise ValueError(f"{path}: no {CONFIG_FILE}")
-        cfg = json.loads(cfg_path.read_text())
+            raise FileNotFoundError(f"{path}: no {CONFIG_FILE} (not a saved {KIND} tokenizer)")
+        cfg = read_json(cfg_path)
         if cfg.get("kind") != KIND:
-            raise ValueError(f"{path}: a {cfg.get('kind')!r} tokenizer, not {KIND!r}")
+            raise ValueError(f"{cfg_path}: a {cfg.get('kind')!r} tokenizer, not {KIND!r}")
+        require_keys(cfg_path, cfg, ("member_kind", "embodiments", "shared_ids"))
         classes = {c.kind: c for c in (FASTTokenizer, BEASTTokenizer, BinningTokenizer)}
         if cfg["member_kind"] not in classes:
-            raise ValueError(f"{path}: unknown member kind {cfg['member_kind']!r}")
+            raise TokenizerFileError(f"{cfg_path}: unknown member kind {cfg['member_kind']!r}")
         member_cls = classes[cfg["member_kind"]]
-        tok = cls(
-            {n: member_cls.from_pretrained(path / n) for n in cfg["embodiments"]},
-            shared_ids=cfg["shared_ids"],
-        )
+        with malformed(cfg_path, f"{KIND} tokenizer config"):
+            names = [str(n) for n in cfg["embodiments"]]
+        members = {n: member_cls.from_pretrained(path / n) for n in names}  # their errors name their files
+        with malformed(cfg_path, f"{KIND} tokenizer config"):
+            tok = cls(members, shared_ids=bool(cfg["shared_ids"]))
         if tok.content_hash != cfg.get("content_hash"):
             raise ValueError(f"{path}: content hash mismatch (files modified or corrupt)")
         return tok

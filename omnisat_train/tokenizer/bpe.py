@@ -92,7 +92,11 @@ class CodeBPE:
 
     @classmethod
     def from_str(cls, s: str, alphabet_size: int) -> CodeBPE:
-        return cls(Tokenizer.from_str(s), alphabet_size)
+        try:
+            tokenizer = Tokenizer.from_str(s)
+        except Exception as e:  # the Rust parser raises a bare Exception
+            raise ValueError(f"CodeBPE: not a serialized tokenizers BPE model ({e})") from e
+        return cls(tokenizer, alphabet_size)
 
     # -- encode / decode ------------------------------------------------------------------------------------
     def encode(self, symbols: np.ndarray) -> list[list[int]]:

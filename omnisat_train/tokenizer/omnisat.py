@@ -23,10 +23,11 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
 from ..atomic import atomic_directory
+from .artifacts import malformed, read_json, read_optional_json, read_safetensors, read_text
 from .base import (
     ChunkInput,
     DecodeResult,
@@ -580,34 +581,45 @@ class OmniSATTokenizer:
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike, device: str = "cpu") -> OmniSATTokenizer:
+        """Load a directory written by :meth:`save_pretrained`. A missing file is a ``FileNotFoundError``, a corrupt
+        or malformed one a :class:`~omnisat_train.tokenizer.artifacts.TokenizerFileError` naming it; a corrupt
+        ``fit_report.json`` (optional, not part of the id mapping) warns and loads without it."""
         path = Path(path)
-        missing = [f for f in _FILES if not (path / f).exists()]
+        missing = [f for f in _FILES if not (path / f).is_file()]
         if missing:
             raise FileNotFoundError(f"{path}: not an OmniSAT tokenizer directory (missing {missing})")
-        cfg = json.loads((path / "tokenizer_config.json").read_text())
+        cfg_file, stats_file = path / "tokenizer_config.json", path / "norm_stats.json"
+        codebooks_file, bpe_file = path / "codebooks.safetensors", path / "bpe.json"
+        cfg = read_json(cfg_file)
         if cfg.get("tokenizer_class") != "OmniSATTokenizer" or cfg.get("format_version") != FORMAT_VERSION:
             raise ValueError(
-                f"{path}: unsupported tokenizer class/version {cfg.get('tokenizer_class')}/{cfg.get('format_version')}"
+                f"{cfg_file}: unsupported tokenizer class/version {cfg.get('tokenizer_class')}/{cfg.get('format_version')}"
             )
-        # Every field is stored: one missing means another version wrote the file, and today's default for it
-        # could change the ids (and the content hash would not match). Say so instead of a hash mismatch.
-        missing_fields = sorted({f.name for f in dataclasses.fields(OmniSATConfig)} - set(cfg["config"]))
+        with malformed(cfg_file, "tokenizer config"):
+            # Every field is stored: one missing means another version wrote the file, and today's default for it
+            # could change the ids (and the content hash would not match). Say so instead of a hash mismatch.
+            missing_fields = sorted({f.name for f in dataclasses.fields(OmniSATConfig)} - set(cfg["config"]))
         if missing_fields:
             raise ValueError(
                 f"{path}: tokenizer_config.json lacks config fields {missing_fields} (written by another version "
                 "of omnisat-train); refit the tokenizer, or add the fields with the values that version used"
             )
-        config = OmniSATConfig.from_dict(cfg["config"])
-        layouts = {n: ActionLayout.from_dict(d) for n, d in cfg["layouts"].items()}
-        stats = {
-            n: NormStats.from_dict(d) for n, d in json.loads((path / "norm_stats.json").read_text()).items()
-        }
-        report = (
-            json.loads((path / "fit_report.json").read_text()) if (path / "fit_report.json").exists() else {}
-        )
-        tok = cls(config, layouts, stats, fit_report=report)
-        tok.modules.load_state_dict(load_file(str(path / "codebooks.safetensors")), strict=True)
-        tok.bpe = CodeBPE.from_str((path / "bpe.json").read_text(), tok.alphabet_size)
+        with malformed(cfg_file, "tokenizer config"):
+            config = OmniSATConfig.from_dict(cfg["config"])
+            layouts = {n: ActionLayout.from_dict(d) for n, d in cfg["layouts"].items()}
+        with malformed(stats_file, "norm stats"):
+            stats = {n: NormStats.from_dict(d) for n, d in read_json(stats_file).items()}
+        report = read_optional_json(path / "fit_report.json") or {}
+        with malformed(stats_file, "norm stats, or they disagree with tokenizer_config.json"):
+            tok = cls(config, layouts, stats, fit_report=report)
+        tensors = read_safetensors(codebooks_file, "pt")
+        with malformed(codebooks_file, "codebooks"):
+            tok.modules.load_state_dict(tensors, strict=True)
+        bpe_text = read_text(bpe_file)
+        # A truncated or overwritten file is named as JSON first, then as a BPE model.
+        read_json(bpe_file, text=bpe_text)
+        with malformed(bpe_file, "BPE model"):
+            tok.bpe = CodeBPE.from_str(bpe_text, tok.alphabet_size)
         if tok.content_hash != cfg.get("content_hash"):
             raise ValueError(f"{path}: content hash mismatch (files changed or corrupted since save)")
         return tok.to(device)

@@ -14,6 +14,7 @@ from omnisat_train.baselines import (
     FASTTokenizer,
 )
 from omnisat_train.episodes import chunk_episodes, load_dev_dataset
+from omnisat_train.tokenizer.artifacts import TokenizerFileError
 from omnisat_train.tokenizer.base import ActionTokenizer, DecodeResult, TokenizerInputError
 from omnisat_train.tokenizer.layout import ActionLayout
 
@@ -234,3 +235,65 @@ def test_fast_matches_the_reference_on_the_synthetic_set():
     assert abs(ours / ref - 1) < 0.05
     assert np.mean([len(i) for i in plain.encode(test)]) <= ours
     assert np.abs(split.decode(ids, 30) - test).mean() == pytest.approx(1.03e-2, rel=0.05)
+
+
+def _garbage(b: bytes) -> bytes:
+    return np.random.default_rng(0).integers(0, 256, len(b), dtype=np.uint8).tobytes()
+
+
+CORRUPTIONS = {
+    "truncated": lambda b: b[: len(b) // 2],
+    "garbage": _garbage,
+    "invalid_utf8": lambda b: b[:20] + b"\xff\xfe" + b[20:],
+}
+
+
+@pytest.mark.parametrize("corruption", sorted(CORRUPTIONS))
+@pytest.mark.parametrize("name", ["tokenizer_config.json", "state.safetensors"])
+@pytest.mark.parametrize("kind", sorted(KINDS))
+def test_corrupt_artifact_file_is_named(fitted, kind, name, corruption, tmp_path):
+    tok = fitted[kind]
+    tok.save_pretrained(tmp_path / "tok")
+    f = tmp_path / "tok" / name
+    f.write_bytes(CORRUPTIONS[corruption](f.read_bytes()))
+    with pytest.raises(TokenizerFileError) as e:
+        type(tok).from_pretrained(tmp_path / "tok")
+    assert str(e.value).startswith(f"{f}: ") and "corrupt" in str(e.value), e.value
+
+
+@pytest.mark.parametrize(
+    ("kind", "edit", "what"),
+    [
+        ("fast", lambda d: d.pop("extra"), "missing key 'extra'"),
+        ("fast", lambda d: d["extra"].pop("min_token"), "missing key 'min_token'"),
+        ("fast", lambda d: d["extra"].update(bpe={"model": 3}), "stored BPE model does not parse"),
+        ("beast", lambda d: d["norm_stats"].pop("q01"), "missing key 'q01'"),
+        ("binning", lambda d: d["config"].update(bins=3), "unexpected keyword argument 'bins'"),
+        ("binning", lambda d: d.pop("layout"), "missing key 'layout'"),
+    ],
+)
+def test_malformed_config_is_named(fitted, kind, edit, what, tmp_path):
+    fitted[kind].save_pretrained(tmp_path / "tok")
+    f = tmp_path / "tok" / "tokenizer_config.json"
+    cfg = json.loads(f.read_text())
+    edit(cfg)
+    f.write_text(json.dumps(cfg))
+    with pytest.raises(TokenizerFileError, match=what) as e:
+        type(fitted[kind]).from_pretrained(tmp_path / "tok")
+    assert str(e.value).startswith(f"{f}: malformed {kind} tokenizer config"), e.value
+
+
+def test_beast_state_without_its_arrays_is_named(fitted, tmp_path):
+    from safetensors.numpy import load_file, save_file
+
+    fitted["beast"].save_pretrained(tmp_path / "tok")
+    f = tmp_path / "tok" / "state.safetensors"
+    save_file({"hi": load_file(f)["hi"]}, f)  # used to be a bare KeyError: 'lo'
+    with pytest.raises(TokenizerFileError, match=rf"^{f}: lacks the arrays \['lo'\]"):
+        BEASTTokenizer.from_pretrained(tmp_path / "tok")
+    f.unlink()
+    with pytest.raises(FileNotFoundError, match=rf"^{f}: missing"):
+        BEASTTokenizer.from_pretrained(tmp_path / "tok")
+    (tmp_path / "tok" / "tokenizer_config.json").unlink()
+    with pytest.raises(FileNotFoundError, match=r"no tokenizer_config\.json"):
+        BEASTTokenizer.from_pretrained(tmp_path / "tok")

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from omnisat_train.baselines import BEASTTokenizer, BinningTokenizer, FASTTokenizer, PerEmbodimentTokenizer
+from omnisat_train.tokenizer.artifacts import TokenizerFileError
 from omnisat_train.tokenizer.base import TokenizerInputError
 from omnisat_train.tokenizer.layout import ActionLayout
 
@@ -63,7 +64,9 @@ def test_binning_members_share_ids_and_clipping_is_counted():
     assert tok.content_hash != _fit(BinningTokenizer, shared=False).content_hash
 
 
-@pytest.mark.parametrize("cls, shared", [(FASTTokenizer, False), (BinningTokenizer, True), (BEASTTokenizer, True)])
+@pytest.mark.parametrize(
+    "cls, shared", [(FASTTokenizer, False), (BinningTokenizer, True), (BEASTTokenizer, True)]
+)
 def test_packet_grammar_accepts_real_packets_and_only_strict_decodable_ones(cls, shared):
     """Every real encoding fits the grammar; every packet a constrained decoder can produce decodes strictly; for
     FAST the other member's ids are never allowed."""
@@ -84,6 +87,28 @@ def test_packet_grammar_accepts_real_packets_and_only_strict_decodable_ones(cls,
         tok.decode([seq], 10, "hand", strict=True)  # raises on a malformed packet
     with pytest.raises(ValueError, match="needs the horizon"):
         tok.members["hand"].packet_grammar("hand")
+
+
+@pytest.mark.parametrize(
+    ("where", "damage", "what"),
+    [
+        ("tokenizer_config.json", lambda b: b[: len(b) // 2], "invalid JSON"),
+        (
+            "tokenizer_config.json",
+            lambda b: b.replace(b'"shared_ids"', b'"shared"'),
+            r"lacks the keys \['shared_ids'\]",
+        ),
+        ("tokenizer_config.json", lambda b: b.replace(b'"binning"', b'"bins"'), "unknown member kind 'bins'"),
+        ("hand/tokenizer_config.json", lambda b: b"\xff" + b, "not valid UTF-8"),
+        ("robot/state.safetensors", lambda b: b[:10], "not a readable safetensors file"),
+    ],
+)
+def test_damaged_member_or_config_is_named(tmp_path, where, damage, what):
+    _fit(BinningTokenizer, shared=True).save_pretrained(tmp_path / "tok")
+    f = tmp_path / "tok" / where
+    f.write_bytes(damage(f.read_bytes()))
+    with pytest.raises(TokenizerFileError, match=f"^{f}: .*{what}"):
+        PerEmbodimentTokenizer.from_pretrained(tmp_path / "tok")
 
 
 def test_decode_takes_integer_ids_only():
