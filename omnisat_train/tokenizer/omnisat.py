@@ -602,7 +602,8 @@ class OmniSATTokenizer:
         if missing_fields:
             raise ValueError(
                 f"{path}: tokenizer_config.json lacks config fields {missing_fields} (written by another version "
-                "of omnisat-train); refit the tokenizer, or add the fields with the values that version used"
+                "of omnisat-train); refit the tokenizer (the content hash covers every field: adding them by hand "
+                "gives a hash mismatch)"
             )
         with malformed(cfg_file, "tokenizer config"):
             config = OmniSATConfig.from_dict(cfg["config"])
