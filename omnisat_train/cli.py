@@ -14,11 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .tokenizer.config import PRESETS, preset
-from .tokenizer.layout import ActionLayout
-from .tokenizer.omnisat import OmniSATTokenizer
+from omnisat_train.smoke import DATA_DIR
+from omnisat_train.tokenizer.config import PRESETS, preset
+from omnisat_train.tokenizer.layout import ActionLayout
+from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
 
-REPO_DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
+DEMO_NPZ = DATA_DIR / "robosuite_panda" / "panda_osc_pose.npz"
 
 
 def parse_layout(spec: str, dim: int) -> ActionLayout:
@@ -37,20 +38,16 @@ def parse_layout(spec: str, dim: int) -> ActionLayout:
     return ActionLayout(dim=dim, extra=groups, **std)
 
 
-def load_npz_episodes(path: str | Path, key: str = "action") -> list[np.ndarray]:
-    path = Path(path)
-    try:
-        d = np.load(path)
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{path}: not a readable .npz file ({e})") from e
-    for k in (key, "episode_ends"):
-        if k not in d:
-            raise ValueError(f"{path}: no array {k!r} (has {sorted(d.keys())})")
-    x, ends = d[key], d["episode_ends"]
-    x = x.reshape(len(x), -1)
-    if len(ends) == 0 or ends[-1] != len(x) or (np.diff(ends) <= 0).any():
-        raise ValueError(f"{path}: episode_ends {ends[:5]}... do not partition {len(x)} steps")
-    return np.split(x.astype(np.float32), ends[:-1])
+def load_npz_episodes(path: str | Path, key: str = "action", layout: str = "single_arm") -> list[np.ndarray]:
+    """The action arrays of every episode of an ``.npz`` file (read and validated by the episode reader)."""
+    from omnisat_train.episodes.npz import read_npz
+
+    with np.load(path) as arrays:  # the action width decides the layout; the reader checks the rest
+        if key not in arrays:
+            raise ValueError(f"{path}: no array {key!r} (has {sorted(arrays.keys())})")
+        dim = int(np.prod(arrays[key].shape[1:]))
+    episodes = read_npz(path, embodiment="cli", layout=parse_layout(layout, dim), action_keys=key)
+    return [ep.actions.astype(np.float32) for ep in episodes]
 
 
 def chunk_episodes(episodes: list[np.ndarray], t: int, stride: int) -> np.ndarray:
@@ -61,7 +58,7 @@ def chunk_episodes(episodes: list[np.ndarray], t: int, stride: int) -> np.ndarra
 
 
 def _fit(args: argparse.Namespace) -> OmniSATTokenizer:
-    episodes = load_npz_episodes(args.npz, args.key)
+    episodes = load_npz_episodes(args.npz, args.key, args.layout)
     layout = parse_layout(args.layout, episodes[0].shape[1])
     given = (("steps", args.steps), ("chunk_len", args.chunk_len), ("batch_size", args.batch_size))
     overrides = {k: v for k, v in given if v is not None}
@@ -134,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     m = tk.add_parser(
         "demo", help="fit on the bundled robosuite Panda teleop data, print MAE and tokens per chunk"
     )
-    m.add_argument("--npz", default=str(REPO_DATA / "robosuite_human_demos" / "panda_osc_pose.npz"))
+    m.add_argument("--npz", default=str(DEMO_NPZ))
     m.add_argument("--preset", default="default", choices=sorted(PRESETS))
     m.add_argument("--steps", type=int, default=200)
     m.add_argument("--batch-size", type=int, default=2048)

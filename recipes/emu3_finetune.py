@@ -16,16 +16,22 @@ reports every non-zero status as 1 (143 after a SIGTERM) and gives a SIGTERM'd t
 import logging
 import sys
 
+from omnisat_train.smoke.prepare import with_smoke_data
 from omnisat_train.training.checkpoint import PREEMPTED_EXIT_CODE
 from omnisat_train.training.launcher import report_exit_status
-from omnisat_train.training.trainer import train
 from omnisat_train.training.registry import parse_cli
+from omnisat_train.training.trainer import train
 
 
 def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
-        result = train(parse_cli())
+        cfg = parse_cli()
+        if (
+            cfg.data.build_smoke_data
+        ):  # the CPU smoke run: build (or reuse) its shards first; training only reads
+            cfg = with_smoke_data(cfg)
+        result = train(cfg)
     except FileExistsError as e:  # the run directory holds or runs another run: say what to do, no traceback
         print(f"error: {e}", file=sys.stderr)
         return 2

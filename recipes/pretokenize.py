@@ -10,15 +10,15 @@
 Outputs per embodiment: ``shard-*.tar`` + journal ``shard-*.json`` (the shard index: keys, token counts, a CRC-32
 per member that every read verifies), ``meta.json`` (with the VQ codebook, action and text vocab sizes the reader
 range-checks and training takes its visual codebook from), ``norm_stats.json``, ``report.json`` (skipped episodes
-and why). See ``omnisat_train/pretokenize.py``.
+and why). See ``omnisat_train/data/pretokenize.py``.
 """
 
 import argparse
 import logging
 from pathlib import Path
 
-from omnisat_train.pretokenize import run_pretokenize
-from omnisat_train.smoke import build_smoke_shards
+from omnisat_train.data.pretokenize import run_pretokenize
+from omnisat_train.smoke.build import build_smoke_shards
 
 
 def main() -> None:

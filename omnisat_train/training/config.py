@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from omnisat_train.loss import LossConfig
+from omnisat_train.core.loss import LossConfig
 
 
 def _check(ok: bool, message: str) -> None:
@@ -35,6 +35,9 @@ class ModelConfig:
     path: str | None = None
     """Directory of an HF-format Emu3 checkpoint (``save_pretrained`` layout, e.g. ``BAAI/Emu3-Base`` converted
     to HF). None builds a random ``Emu3ForCausalLM`` from the sizes below (tests, CPU smoke)."""
+    tokenizer_path: str | None = None
+    """Directory of the HF text tokenizer (``save_pretrained``). None: ``path``'s (an Emu3 checkpoint holds its
+    tokenizer)."""
     vocab_size: int = 184_622
     """Base vocabulary (text + visual tokens) before ``add_action_tokens`` appends the action vocabulary."""
     hidden_size: int = 4096
@@ -106,7 +109,8 @@ class DataConfig:
     seq_len: int = 8192
     """Tokens per packed row."""
     build_smoke_data: bool = False
-    """Pretokenize the small real datasets bundled in ``data/`` into ``shard_dir`` first (CPU smoke, CI)."""
+    """Before training, build the smoke shards from the real episodes bundled with the package into ``shard_dir``
+    (CPU smoke, CI): the recipe does it with :func:`omnisat_train.smoke.prepare.with_smoke_data`."""
     num_workers: int = 4
     """DataLoader worker processes per rank."""
 

@@ -2,12 +2,10 @@
 
 Three questions, answered once per run and the same way on every rank:
 
-1. **Which shards?** A pretokenized dataset (``data.shard_dir`` holding one shard set per embodiment), or the
-   bundled smoke data (``data.build_smoke_data``): :func:`omnisat_train.smoke.build_smoke_shards` builds it with
-   its own OmniSAT tokenizer, and a run with *another* action tokenizer (FAST, BEAST, binning, another OmniSAT
-   fit) gets its own shards from the same episodes, text tokenizer and VQ model, under
-   ``<shard_dir>/tokenized/<content_hash>/`` (built once, reused after). Action ids never meet a model trained
-   with another tokenizer: the loader checks every shard set's content hash.
+1. **Which shards?** A pretokenized dataset: ``data.shard_dir`` holding one shard set per embodiment, made with
+   the action tokenizer ``action_tokenizer.path`` (the smoke data is one too, built before training by
+   :mod:`omnisat_train.smoke.prepare`). Action ids never meet a model trained with another tokenizer: the loader
+   checks every shard set's content hash.
 2. **Which episodes are held back?** Per embodiment, the ``eval.holdout_episodes`` episodes whose
    ``sha256("<embodiment>/<episode_id>")`` is smallest: stable across runs, world sizes and shard layouts, and
    independent of the mixture's order. The training streams never see them (:class:`TrainSplit`).
@@ -28,15 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from omnisat_train.mixing import Mixture, SourceIndex, load_mixture, vq_codebook_size
-from omnisat_train.records import TokenizedEpisode
-from omnisat_train.shards import ShardFormatError, ShardSet, atomic_write_json, read_journal
+from omnisat_train.core.records import TokenizedEpisode
+from omnisat_train.data.mixing import Mixture, SourceIndex, load_mixture, vq_codebook_size
+from omnisat_train.data.shards import ShardFormatError, ShardSet, read_journal
 
 log = logging.getLogger(__name__)
-
-#: Shards of the smoke episodes made with a non-default action tokenizer: ``<smoke root>/tokenized/<hash>/``.
-TOKENIZED_DIR = "tokenized"
-_DONE = "done.json"
 
 
 # --------------------------------------------------------------------------------------------- action tokenizers
@@ -93,44 +87,41 @@ def prepare_data(
     *,
     shard_dir: str | Path,
     mixture: str,
-    build_smoke_data: bool,
     action_tokenizer: Any = None,
     action_tokenizer_path: str | Path | None = None,
     text_tokenizer_path: str | Path | None = None,
     codebook_size: int | None = None,
 ) -> RunData:
-    """Locate (or, for the smoke data, build) the run's shards and tokenizers. Call on the main process first
-    (``accelerator.main_process_first()``): builds are written atomically and reused by the other ranks.
+    """Open the run's shards and tokenizers (read only: the smoke data is built before training, by
+    :func:`omnisat_train.smoke.prepare.with_smoke_data`).
 
-    ``action_tokenizer`` (an object) wins over ``action_tokenizer_path``; for a pretokenized dataset one of them
-    is required, and ``text_tokenizer_path`` too (an Emu3 checkpoint directory holds its tokenizer).
+    ``action_tokenizer`` (an object) wins over ``action_tokenizer_path``; one of them is required (the tokenizer the
+    shards were made with), and ``text_tokenizer_path`` too (an Emu3 checkpoint directory holds its tokenizer).
     """
     from transformers import AutoTokenizer
+
+    from omnisat_train.core.vision import EMU3_CODEBOOK_SIZE
 
     mix = load_mixture(mixture)
     if action_tokenizer is None and action_tokenizer_path is not None:
         action_tokenizer = load_action_tokenizer(action_tokenizer_path)
-    if build_smoke_data:
-        embodiments = sorted({src.embodiment for src in mix.sources})
-        root, action_tokenizer, text_dir, codebook = smoke_shards(shard_dir, action_tokenizer, embodiments)
-    else:
-        if action_tokenizer is None:
-            raise ValueError(
-                "a pretokenized dataset needs its action tokenizer: set action_tokenizer.path (the tokenizer the "
-                "shards were made with) or pass action_tokenizer="
-            )
-        if text_tokenizer_path is None:
-            raise ValueError("a pretokenized dataset needs a text tokenizer (model.path holds Emu3's)")
-        from omnisat_train.vision import EMU3_CODEBOOK_SIZE
-
-        root, text_dir = Path(shard_dir), Path(text_tokenizer_path)
-        # The VQ model's size, recorded in meta.json at pretokenization; Emu3's only when no set holds images.
-        recorded = vq_codebook_size(mix, root)
-        if codebook_size and recorded and codebook_size != recorded:
-            raise ValueError(
-                f"codebook_size={codebook_size}, but the shards hold codes of a {recorded}-code VQ model"
-            )
-        codebook = codebook_size or recorded or EMU3_CODEBOOK_SIZE
+    if action_tokenizer is None:
+        raise ValueError(
+            "a pretokenized dataset needs its action tokenizer: set action_tokenizer.path (the tokenizer the "
+            "shards were made with) or pass action_tokenizer="
+        )
+    if text_tokenizer_path is None:
+        raise ValueError(
+            "a pretokenized dataset needs a text tokenizer: set model.tokenizer_path (or model.path)"
+        )
+    root, text_dir = Path(shard_dir), Path(text_tokenizer_path)
+    # The VQ model's size, recorded in meta.json at pretokenization; Emu3's only when no set holds images.
+    recorded = vq_codebook_size(mix, root)
+    if codebook_size and recorded and codebook_size != recorded:
+        raise ValueError(
+            f"codebook_size={codebook_size}, but the shards hold codes of a {recorded}-code VQ model"
+        )
+    codebook = codebook_size or recorded or EMU3_CODEBOOK_SIZE
     norm_stats = {}
     for src in mix.sources:
         for p in sorted(Path(root).glob(src.shards)):
@@ -141,70 +132,6 @@ def prepare_data(
         data_root=Path(root), mixture=mix, action_tokenizer=action_tokenizer,
         text_tokenizer=AutoTokenizer.from_pretrained(text_dir), codebook_size=codebook, norm_stats=norm_stats,
     )  # fmt: skip
-
-
-def smoke_shards(
-    root: str | Path, action_tokenizer: Any = None, embodiments: Sequence[str] | None = None
-) -> tuple[Path, Any, Path, int]:
-    """``(shards dir, action tokenizer, text tokenizer dir, VQ codebook size)`` of the bundled smoke data made
-    with ``action_tokenizer`` (default: the smoke build's own OmniSAT fit); another tokenizer's shards hold the
-    ``embodiments`` it is needed for (default: all of the smoke data's). Builds what is missing."""
-    from omnisat_train.smoke import build_smoke_shards
-    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
-
-    art = build_smoke_shards(root)
-    codebook = int(json.loads((art.vqvae / "config.json").read_text())["codebook_size"])
-    if action_tokenizer is None:
-        return (
-            art.shards,
-            OmniSATTokenizer.from_pretrained(art.action_tokenizer),
-            art.text_tokenizer,
-            codebook,
-        )
-    h = action_tokenizer.content_hash
-    if h == art.action_tokenizer_hash:
-        return art.shards, action_tokenizer, art.text_tokenizer, codebook
-    out = art.root / TOKENIZED_DIR / h
-    if not (out / _DONE).is_file():
-        _pretokenize_smoke(art, action_tokenizer, out, embodiments)
-    return out / "shards", action_tokenizer, art.text_tokenizer, codebook
-
-
-def _pretokenize_smoke(art: Any, action_tokenizer: Any, out: Path, embodiments: Sequence[str] | None) -> None:
-    """The smoke episodes with another action tokenizer: same episodes, VQ grids and instruction ids."""
-    from transformers import Emu3VQVAE, PreTrainedTokenizerFast
-
-    from omnisat_train.embodiment import load_embodiment_specs
-    from omnisat_train.pretokenize import Tokenizers, pretokenize, read_spec_episodes
-    from omnisat_train.smoke import SMOKE_SPECS
-    from omnisat_train.vision import VQImageEncoder
-
-    specs = load_embodiment_specs(SMOKE_SPECS)
-    if embodiments is not None:
-        unknown = set(embodiments) - set(specs)
-        if unknown:
-            raise ValueError(f"the smoke data has no embodiment {sorted(unknown)} (it has {sorted(specs)})")
-        specs = {name: spec for name, spec in specs.items() if name in embodiments}
-    missing = [name for name in specs if name not in action_tokenizer.embodiments]
-    if missing:
-        raise ValueError(
-            f"the action tokenizer knows embodiments {list(action_tokenizer.embodiments)}, the smoke data also "
-            f"needs {missing}"
-        )
-    tok = Tokenizers(
-        action=action_tokenizer,
-        frames=VQImageEncoder(Emu3VQVAE.from_pretrained(art.vqvae).eval()),
-        text=PreTrainedTokenizerFast.from_pretrained(art.text_tokenizer),
-    )
-    log.info(
-        "pretokenizing the smoke episodes for action tokenizer %s into %s", action_tokenizer.content_hash, out
-    )
-    episodes = {name: read_spec_episodes(spec) for name, spec in specs.items()}
-    pretokenize(
-        list(specs.values()), tok, out / "shards", episodes=episodes, episodes_per_shard=4, progress=False
-    )
-    action_tokenizer.save_pretrained(str(out / "action_tokenizer"))
-    atomic_write_json(out / _DONE, {"action_tokenizer_hash": action_tokenizer.content_hash})
 
 
 # --------------------------------------------------------------------------------------------- held-back split
@@ -264,8 +191,8 @@ def split_holdout(sources: Sequence[SourceIndex], per_embodiment: int) -> list[E
 
 
 class TrainSplit:
-    """A mixture source without its held-back samples; the interface of :class:`~omnisat_train.mixing.SourceIndex`
-    that :class:`~omnisat_train.mixing.MixtureStream` uses (``len``, indexing, ``source``, ``content_hash``)."""
+    """A mixture source without its held-back samples; the interface of :class:`~omnisat_train.data.mixing.SourceIndex`
+    that :class:`~omnisat_train.data.mixing.MixtureStream` uses (``len``, indexing, ``source``, ``content_hash``)."""
 
     def __init__(self, base: SourceIndex, exclude: Sequence[int] = ()) -> None:
         drop = set(int(i) for i in exclude)

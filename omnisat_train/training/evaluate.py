@@ -3,11 +3,11 @@
 Two measurements over the same episodes (never trained on, see :mod:`.data`):
 
 - **Teacher forced**: the episodes' samples packed like training rows, through
-  :func:`~omnisat_train.loss.vla_loss` without gradients: per-type loss and action-token accuracy (argmax of the
+  :func:`~omnisat_train.core.loss.vla_loss` without gradients: per-type loss and action-token accuracy (argmax of the
   next token at every action target).
 - **Decoded actions**: for every keyframe, the prompt the model sees at inference (prefix, the window's earlier
   frames with their true packets, the current views, ``<|action start|>``) -> one generated packet (constrained
-  to action ids, :func:`~omnisat_train.generation.predict_actions`) -> the action tokenizer's relaxed decode ->
+  to action ids, :func:`~omnisat_train.core.generation.predict_actions`) -> the action tokenizer's relaxed decode ->
   mean absolute error against the true chunk in original units (m, rad, gripper units, ...), and the fraction of
   packets that were invalid (no ``<|action end|>``, or ids the tokenizer had to repair). Invalid packets still
   count in the MAE with their repaired decode: a tokenizer whose packets often break pays for it there too.
@@ -27,12 +27,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from omnisat_train.generation import predict_actions
-from omnisat_train.loss import LossConfig, LossMetrics, TargetCounts, vla_loss
-from omnisat_train.packing import PackedBatch, pack_lengths
-from omnisat_train.records import TokenizedEpisode
-from omnisat_train.sequence import SampleBuilder
-from omnisat_train.vocab import ActionVocab
+from omnisat_train.core.generation import predict_actions
+from omnisat_train.core.loss import LossConfig, LossMetrics, TargetCounts, vla_loss
+from omnisat_train.core.packing import PackedBatch, SequencePacker
+from omnisat_train.core.records import TokenizedEpisode
+from omnisat_train.core.sequence import SampleBuilder
+from omnisat_train.core.vocab import ActionVocab
 
 
 @dataclass
@@ -93,11 +93,8 @@ def teacher_forced_metrics(
     samples = [s for ep in episodes for s in builder.build(ep)]
     if not samples:
         return {}
-    rows = pack_lengths([len(s) for s in samples], seq_len, "bfd")
-    batches = [
-        collate([[samples[i] for i in row] for row in rows[b : b + rows_per_batch]])
-        for b in range(0, len(rows), rows_per_batch)
-    ]
+    rows = SequencePacker(seq_len, strategy="bfd").pack(samples)
+    batches = [collate(rows[b : b + rows_per_batch]) for b in range(0, len(rows), rows_per_batch)]
     plan = _deal(len(batches), rank, world)
     counts = TargetCounts.from_batches(
         [batches[i] for i, real in plan if real], len(embodiments)

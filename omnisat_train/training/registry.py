@@ -15,7 +15,7 @@ import difflib
 import sys
 from collections.abc import Sequence
 
-from omnisat_train.loss import LossConfig
+from omnisat_train.core.loss import LossConfig
 from omnisat_train.training.config import (
     CheckpointConfig,
     DataConfig,

@@ -31,7 +31,7 @@ SAFE_ON_RESUME: tuple[str, ...] = (
     # location (their tokenizer hash is checked on read), the smoke build switch, the launch check
     "action_tokenizer.", "data.shard_dir", "data.build_smoke_data", "distributed.expected_world_size",
     # numerics-only model switches: the same weights and the same function
-    "model.gradient_checkpointing", "model.attn_implementation",
+    "model.gradient_checkpointing", "model.attn_implementation", "model.tokenizer_path",
 )  # fmt: skip
 
 

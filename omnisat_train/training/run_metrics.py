@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from omnisat_train.loss import KINDS, LossConfig, LossMetrics
-from omnisat_train.packing import PackedBatch
+from omnisat_train.core.loss import KINDS, LossConfig, LossMetrics
+from omnisat_train.core.packing import PackedBatch
 from omnisat_train.training.metrics import MetricsLogger, perf_metrics
 from omnisat_train.training.step import StepResult
 

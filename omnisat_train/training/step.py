@@ -1,6 +1,6 @@
 """One optimizer step, lerobot's way: accumulate -> autocast -> backward -> clip on sync -> step -> schedule.
 
-The loss is the plugin core's (:mod:`omnisat_train.loss`): per (type, embodiment) sums divided by the target
+The loss is the plugin core's (:mod:`omnisat_train.core.loss`): per (type, embodiment) sums divided by the target
 counts of the *whole* optimizer step, all micro-batches and all ranks (counted before the first forward), so
 gradient accumulation and data parallelism give exactly the gradient of one big batch. ``vla_loss`` multiplies
 each micro-batch loss by ``grad_divisor(GA, world)`` once, undoing the ``1/GA`` of ``accelerator.backward`` /
@@ -21,8 +21,8 @@ from typing import Any
 
 import torch
 
-from omnisat_train.loss import LossConfig, LossMetrics, TargetCounts, grad_divisor, vla_loss
-from omnisat_train.packing import PackedBatch
+from omnisat_train.core.loss import LossConfig, LossMetrics, TargetCounts, grad_divisor, vla_loss
+from omnisat_train.core.packing import PackedBatch
 
 log = logging.getLogger("omnisat_train.train")
 

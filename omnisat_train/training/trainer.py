@@ -29,9 +29,10 @@ from typing import Any, Literal
 
 import torch
 
-from omnisat_train.mixing import MixtureLoader, Packing, SourceIndex
-from omnisat_train.packing import PackedBatch, PackingCollator
-from omnisat_train.sequence import SampleBuilder, SampleConfig
+from omnisat_train.core.packing import PackedBatch, PackingCollator
+from omnisat_train.core.sequence import SampleBuilder, SampleConfig
+from omnisat_train.core.vision import ImageLayout
+from omnisat_train.data.mixing import MixtureLoader, Packing, SourceIndex
 from omnisat_train.training import data as rundata
 from omnisat_train.training.checkpoint import PREEMPTED_EXIT_CODE, PreemptionHandler, TrainingProgress
 from omnisat_train.training.checkpointer import Checkpointer
@@ -39,7 +40,6 @@ from omnisat_train.training.config import RecipeConfig, config_to_dict, save_con
 from omnisat_train.training.evaluate import Evaluator
 from omnisat_train.training.run_metrics import TrainingMetrics
 from omnisat_train.training.step import StepResult, train_step
-from omnisat_train.vision import ImageLayout
 
 log = logging.getLogger("omnisat_train.train")
 
@@ -67,8 +67,8 @@ class TrainResult:
 def train(cfg: RecipeConfig, *, action_tokenizer: Any = None,
           on_step: Callable[[StepResult], None] | None = None) -> TrainResult:  # fmt: skip
     """Run ``cfg`` end to end on this process (every rank calls it). ``action_tokenizer`` (any
-    :class:`~omnisat_train.tokenizer.base.ActionTokenizer`) replaces the one of ``cfg.action_tokenizer``; with the
-    smoke data, its own shards are built from the same episodes. ``on_step`` is called after every step."""
+    :class:`~omnisat_train.tokenizer.base.ActionTokenizer`, the one the shards were made with) replaces loading
+    ``cfg.action_tokenizer.path``. ``on_step`` is called after every step."""
     with _fresh_accelerate_state():
         trainer = Trainer(cfg, action_tokenizer=action_tokenizer, on_step=on_step)
         try:
@@ -129,15 +129,17 @@ class Trainer:
 
     # ---- setup -------------------------------------------------------------------------------------------------
     def _build_data(self, action_tokenizer: Any) -> None:
-        """Shards (the smoke data built per action tokenizer, main process first), tokenizers, held-back split,
-        samples, packed rows and the rank's loader."""
-        cfg, acc = self.cfg, self.accelerator
-        with acc.main_process_first():
-            d = self.data = rundata.prepare_data(
-                shard_dir=cfg.data.shard_dir, mixture=cfg.data.mixture, build_smoke_data=cfg.data.build_smoke_data,
-                action_tokenizer=action_tokenizer, action_tokenizer_path=cfg.action_tokenizer.path,
-                text_tokenizer_path=cfg.model.path,
-            )  # fmt: skip
+        """Shards and tokenizers (read only), the held-back split, samples and packed rows."""
+        cfg = self.cfg
+        if cfg.data.build_smoke_data:
+            raise ValueError(
+                "data.build_smoke_data is set: build the smoke shards before training, "
+                "cfg = omnisat_train.smoke.prepare.with_smoke_data(cfg) (recipes/emu3_finetune.py does)"
+            )
+        d = self.data = rundata.prepare_data(
+            shard_dir=cfg.data.shard_dir, mixture=cfg.data.mixture, action_tokenizer=action_tokenizer,
+            action_tokenizer_path=cfg.action_tokenizer.path, text_tokenizer_path=cfg.model.tokenizer_path or cfg.model.path,
+        )  # fmt: skip
         self.action_tokenizer = d.action_tokenizer
         full = [SourceIndex(s, d.data_root) for s in d.mixture.sources]
         self.held = (
@@ -156,9 +158,9 @@ class Trainer:
     def _build_model(self) -> None:
         """The decoder + the action vocab (before prepare: ZeRO-3 partitions whatever shape prepare sees), the
         sample builder, the loader, optimizer and schedule; then ``accelerator.prepare``."""
+        from omnisat_train.core.vocab import add_action_tokens
         from omnisat_train.training.flops import FlopsModel, current_device_peak_flops
         from omnisat_train.training.model import build_model, build_optimizer, build_scheduler
-        from omnisat_train.vocab import add_action_tokens
 
         cfg, acc, d = self.cfg, self.accelerator, self.data
         model = build_model(cfg.model, d.text_tokenizer)

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import json
 import math
-import runpy
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,36 +14,25 @@ import numpy as np
 from omnisat_train.training.checkpoint import read_manifest
 from omnisat_train.training.metrics import read_metrics_jsonl
 
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "ar_efficiency.py"
+REPO = Path(__file__).resolve().parents[2]
 EMBODIMENTS = ["robot", "human"]
 
 
 def test_smoke_mode_runs_every_tokenizer_through_the_same_loop(tmp_path, tmp_path_factory):
-    main = runpy.run_path(str(BENCH))["main"]
     out = tmp_path / "results"
     # The smoke build test_loop.py makes, when it ran in this session (built here otherwise).
     smoke = tmp_path_factory.getbasetemp() / "omnisat_smoke"
-    assert (
-        main(
-            [
-                "--smoke-test",
-                "--out",
-                str(out),
-                "--work-dir",
-                str(tmp_path / "work"),
-                "--smoke-dir",
-                str(smoke),
-                "--timing-rounds",
-                "2",
-            ]
-        )
-        == 0
-    )
+    cmd = [sys.executable, "-m", "benchmarks.ar_efficiency", "--smoke-test", "--out", str(out),
+           "--work-dir", str(tmp_path / "work"), "--smoke-dir", str(smoke), "--timing-rounds", "2"]  # fmt: skip
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
 
     result = json.loads((out / "ar_efficiency_smoke_test.json").read_text())
     assert result["benchmark"] == "ar_efficiency" and result["schema_version"] == 1
     assert result["embodiments"] == EMBODIMENTS and result["reference"] == "omnisat"
     assert result["params_non_embedding"] > 0
+    assert result["code"].keys() == {"commit", "modified"} and result["timestamp"]
+    assert result["machine"]["device"] and result["machine"]["torch_threads"] == 1  # the --threads default
     recs = result["records"]
     assert [r["tokenizer"] for r in recs] == ["omnisat", "fast"]
 

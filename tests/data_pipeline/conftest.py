@@ -1,4 +1,4 @@
-"""Fixtures on the bundled real smoke data (data/smoke): the pretokenized smoke build, once per session."""
+"""Fixtures on the bundled real smoke data (omnisat_train/smoke/data): the pretokenized smoke build, once per session."""
 
 import dataclasses
 import hashlib
@@ -6,9 +6,9 @@ import hashlib
 import numpy as np
 import pytest
 
-from omnisat_train.embodiment import load_embodiment_specs
-from omnisat_train.pretokenize import Tokenizers, load_tokenizers, read_spec_episodes
-from omnisat_train.smoke import SMOKE_SPECS, build_smoke_shards
+from omnisat_train.data.embodiment import load_embodiment_specs
+from omnisat_train.data.pretokenize import Tokenizers, load_tokenizers, read_spec_episodes
+from omnisat_train.smoke.build import SMOKE_SPECS, build_smoke_shards
 
 
 @pytest.fixture(scope="session")

@@ -1,19 +1,22 @@
 """The loader benchmark runs (briefly) on the smoke shards and writes the JSON and table it promises."""
 
 import json
-import runpy
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "loader.py"
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_loader_benchmark_json(smoke, tmp_path):
-    run = runpy.run_path(str(BENCH))["run"]
-    report = run(tmp_path, seconds=0.5, workers=(0,), warmup=1, data=smoke.root)
+    cmd = [sys.executable, "-m", "benchmarks.loader", "--seconds", "0.5", "--workers", "0", "--warmup", "1",
+           "--data", str(smoke.root), "--out", str(tmp_path)]  # fmt: skip
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
     on_disk = json.loads((tmp_path / "loader.json").read_text())
-    assert on_disk == json.loads(json.dumps(report))
     arith = on_disk["arithmetic"]
     assert arith["flops_per_token"] == pytest.approx(6 * 8.5e9)
     assert arith["h100_peak_bf16_flops"] == pytest.approx(989e12)
@@ -23,5 +26,12 @@ def test_loader_benchmark_json(smoke, tmp_path):
     assert r["workers"] == 0 and r["batches"] > 0 and r["tokens_per_s"] > 0 and r["samples_per_s"] > 0
     assert 0.5 < r["packing_efficiency"] <= 1.0
     assert set(r["realized_ratios"]) == {"robot", "human"}
+    assert on_disk["best_tokens_per_s"] == r["tokens_per_s"]
     assert on_disk["meets_target"] == (on_disk["best_tokens_per_s"] >= arith["target_tokens_per_s"])
-    assert "| workers | samples/s | tokens/s |" in (tmp_path / "loader.md").read_text()
+    # The metadata every benchmark records (benchmarks/common.py): the commit measured and the machine.
+    assert re.fullmatch("[0-9a-f]{40}|", on_disk["code"]["commit"])  # empty outside a git checkout
+    assert isinstance(on_disk["code"]["modified"], list)
+    assert on_disk["machine"]["cpus"] >= 1 and on_disk["machine"]["torch"] and on_disk["timestamp"]
+    table = (tmp_path / "loader.md").read_text()
+    assert "| workers | samples/s | tokens/s |" in table and table.count("\n| 0 |") == 1
+    assert proc.stdout.strip().endswith(table.strip().splitlines()[-1])

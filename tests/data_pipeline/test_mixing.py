@@ -7,10 +7,17 @@ from itertools import islice
 import numpy as np
 import pytest
 
-from omnisat_train.mixing import Mixture, MixtureLoader, MixtureSource, MixtureStream, Packing, load_mixture
-from omnisat_train.packing import PackingCollator
-from omnisat_train.shards import ShardFormatError
-from omnisat_train.smoke import smoke_sample_builder
+from omnisat_train.core.packing import PackingCollator
+from omnisat_train.data.mixing import (
+    Mixture,
+    MixtureLoader,
+    MixtureSource,
+    MixtureStream,
+    Packing,
+    load_mixture,
+)
+from omnisat_train.data.shards import ShardFormatError
+from omnisat_train.smoke.build import smoke_sample_builder
 
 MIX = load_mixture("cpu_smoke")
 
@@ -24,7 +31,7 @@ def test_mixture_tables_load_by_name():
     assert paper.target_ratios() == pytest.approx({"robot": 0.8, "human": 0.2})
     assert MIX.target_ratios() == pytest.approx({"robot": 0.8, "human": 0.2})
     assert [s.shards for s in MIX.sources] == ["robot/shard-*.tar", "human/shard-*.tar"]
-    with pytest.raises(FileNotFoundError, match=r"known mixtures: .*cpu_smoke"):
+    with pytest.raises(FileNotFoundError, match=r"bundled mixtures: .*cpu_smoke.*or pass the path"):
         load_mixture("no_such_mixture")
     with pytest.raises(ValueError, match="weight must be a positive number"):
         MixtureSource("robot", "robot/*.tar", -1)

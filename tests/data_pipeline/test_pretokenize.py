@@ -7,15 +7,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from omnisat_train.embodiment import EmbodimentSpec, SourceSpec, load_embodiment_specs
-from omnisat_train.pretokenize import (
+from omnisat_train.data.embodiment import EmbodimentSpec, SourceSpec, load_embodiment_specs
+from omnisat_train.data.pretokenize import (
     finalize_shard_set,
     pretokenize,
     pretokenize_embodiment,
     read_spec_episodes,
 )
-from omnisat_train.shards import ShardFormatError, ShardSet
-from omnisat_train.smoke import SMOKE_DATA_DIR
+from omnisat_train.data.shards import ShardFormatError, ShardSet
+from omnisat_train.smoke.build import SMOKE_DATA_DIR
 
 
 def shard_bytes(root: Path) -> dict[str, bytes]:

@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from omnisat_train.mixing import (
+from omnisat_train.core.packing import PackingCollator
+from omnisat_train.core.vision import ImageLayout
+from omnisat_train.data.mixing import (
     Mixture,
     MixtureLoader,
     MixtureSource,
@@ -22,12 +24,10 @@ from omnisat_train.mixing import (
     load_mixture,
     vq_codebook_size,
 )
-from omnisat_train.packing import PackingCollator
-from omnisat_train.pretokenize import pretokenize_embodiment
-from omnisat_train.shards import SHARD_FORMAT, ShardFormatError, ShardReader, ShardSet, decode_episode
-from omnisat_train.smoke import smoke_sample_builder
+from omnisat_train.data.pretokenize import pretokenize_embodiment
+from omnisat_train.data.shards import SHARD_FORMAT, ShardFormatError, ShardReader, ShardSet, decode_episode
+from omnisat_train.smoke.build import smoke_sample_builder
 from omnisat_train.training.data import estimate_steps_per_epoch, prepare_data, split_holdout
-from omnisat_train.vision import ImageLayout
 
 MIX = load_mixture("cpu_smoke")
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import webdataset as wds
 
-from omnisat_train.pretokenize import tokenize_episodes
-from omnisat_train.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode
-from omnisat_train.shards import (
+from omnisat_train.core.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode
+from omnisat_train.data.pretokenize import tokenize_episodes
+from omnisat_train.data.shards import (
     ShardFormatError,
     ShardReader,
     ShardSet,

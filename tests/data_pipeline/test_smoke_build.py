@@ -6,8 +6,8 @@ import shutil
 import pytest
 import torch
 
-from omnisat_train import smoke as smoke_mod
-from omnisat_train.smoke import MANIFEST, SMOKE_VERSION, build_smoke_shards, load_smoke_artifacts
+from omnisat_train.smoke import build as smoke_mod
+from omnisat_train.smoke.build import MANIFEST, SMOKE_VERSION, build_smoke_shards, load_smoke_artifacts
 
 
 def test_a_moved_build_is_reused(smoke, tmp_path):
@@ -58,7 +58,7 @@ def _set_bytes(root) -> dict[str, bytes]:
 def test_an_interrupted_build_resumes(smoke, tmp_path, monkeypatch):
     """Killed inside pretokenization (after 3 shards) on the first build: the rerun resumes those shards (the VQ
     model loaded back from vqvae/ fingerprints as the in-memory one did) and ends equal to an uninterrupted build."""
-    from omnisat_train import pretokenize as pretokenize_mod
+    from omnisat_train.data import pretokenize as pretokenize_mod
 
     real, calls = pretokenize_mod._write_shard, []
 

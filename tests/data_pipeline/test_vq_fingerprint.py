@@ -11,9 +11,9 @@ import pytest
 import torch
 from transformers import Emu3VQVAE
 
-from omnisat_train.pretokenize import vq_fingerprint, vq_semantic_config
-from omnisat_train.smoke import SEED, tiny_vqvae_config
-from omnisat_train.vision import VQImageEncoder
+from omnisat_train.core.vision import VQImageEncoder
+from omnisat_train.data.pretokenize import vq_fingerprint, vq_semantic_config
+from omnisat_train.smoke.build import SEED, tiny_vqvae_config
 
 
 def fingerprint(model, **kw) -> str:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from omnisat_train.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode
+from omnisat_train.core.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode
 from omnisat_train.tokenizer.config import GroupConfig, preset
 from omnisat_train.tokenizer.layout import ActionLayout
 from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
@@ -180,7 +180,7 @@ def vqvae():
 @pytest.fixture(scope="session")
 def bridge_grids(bridge, vqvae) -> list[list[list[np.ndarray]]]:
     """VQ grids of the keyframes of every frame-episode: [episode][keyframe][view] -> [8, 8] int32."""
-    from omnisat_train.vision import VQImageEncoder
+    from omnisat_train.core.vision import VQImageEncoder
 
     enc = VQImageEncoder(vqvae)
     names = list(bridge["views"])

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from omnisat_train.generation import ActionPacketLogitsProcessor, predict_actions
-from omnisat_train.vocab import ActionVocabMismatchError, add_action_tokens
+from omnisat_train.core.generation import ActionPacketLogitsProcessor, predict_actions
+from omnisat_train.core.vocab import ActionVocabMismatchError, add_action_tokens
 
 from .conftest import HORIZON, tiny_emu3, tiny_qwen2
 

@@ -5,11 +5,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from omnisat_train.loss import LossConfig, LossMetrics, TargetCounts, grad_divisor, vla_loss
-from omnisat_train.packing import PackingCollator, pack_lengths
-from omnisat_train.sequence import SampleBuilder, SampleConfig
-from omnisat_train.vision import ImageLayout
-from omnisat_train.vocab import add_action_tokens
+from omnisat_train.core.loss import LossConfig, LossMetrics, TargetCounts, grad_divisor, vla_loss
+from omnisat_train.core.packing import PackingCollator, pack_lengths
+from omnisat_train.core.sequence import SampleBuilder, SampleConfig
+from omnisat_train.core.vision import ImageLayout
+from omnisat_train.core.vocab import add_action_tokens
 
 from .conftest import CODEBOOK, tiny_emu3
 

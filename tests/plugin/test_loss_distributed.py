@@ -10,7 +10,7 @@ import pytest
 RANK_SCRIPT = """
 import json, sys
 import torch, torch.distributed as dist
-from omnisat_train.loss import LossMetrics, LossOutput, TargetCounts
+from omnisat_train.core.loss import LossMetrics, LossOutput, TargetCounts
 
 rank, port = int(sys.argv[1]), int(sys.argv[2])
 dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)

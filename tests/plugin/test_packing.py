@@ -5,15 +5,15 @@ import pytest
 import torch
 from transformers import DataCollatorWithFlattening
 
-from omnisat_train.packing import (
+from omnisat_train.core.packing import (
     IGNORE_INDEX,
     PackingCollator,
     SequencePacker,
     pack_lengths,
 )
-from omnisat_train.sequence import SampleBuilder, SampleConfig
-from omnisat_train.vision import ImageLayout
-from omnisat_train.vocab import add_action_tokens
+from omnisat_train.core.sequence import SampleBuilder, SampleConfig
+from omnisat_train.core.vision import ImageLayout
+from omnisat_train.core.vocab import add_action_tokens
 
 from .conftest import CODEBOOK, tiny_emu3, tiny_qwen2
 
@@ -138,13 +138,31 @@ def realistic_lengths(n: int, rng: np.random.Generator) -> list[int]:
     return (rng.integers(20, 61, n) + rng.integers(1000, 4001, n) + 9 + rng.integers(10, 61, n)).tolist()
 
 
+def efficiency(rows: list[list[int]], seq_len: int) -> float:
+    return sum(map(sum, rows)) / (len(rows) * seq_len)
+
+
 def test_packing_efficiency_at_8192_on_realistic_lengths():
-    packer = SequencePacker(8192, buffer_size=1024, min_fill=0.99, length=int)
-    rows = list(packer(realistic_lengths(4096, np.random.default_rng(0))))
-    assert sum(map(len, rows)) == 4096
+    """Rounds of 1024 samples, as the mixing loader packs its rounds: ``auto`` reaches 98%, BFD alone does not."""
+    lengths = realistic_lengths(4096, np.random.default_rng(0))
+    packer = SequencePacker(8192, length=int)
+    rows = [row for i in range(0, 4096, 1024) for row in packer.pack(lengths[i : i + 1024])]
+    assert sorted(n for r in rows for n in r) == sorted(lengths)
     assert all(sum(r) <= 8192 for r in rows)
-    assert packer.stats.samples == 4096 and packer.stats.efficiency >= 0.98, packer.stats.to_dict()
-    # Plain best-fit-decreasing on the same buffers stays below: the subset-sum rows are what reach 98%.
-    bfd = SequencePacker(8192, buffer_size=1024, min_fill=0.0, strategy="bfd", length=int)
-    list(bfd(realistic_lengths(4096, np.random.default_rng(0))))
-    assert bfd.stats.efficiency < packer.stats.efficiency
+    assert efficiency(rows, 8192) >= 0.98, efficiency(rows, 8192)
+    # Plain best-fit-decreasing on the same rounds stays below: the subset-sum rows are what reach 98%.
+    bfd = SequencePacker(8192, strategy="bfd", length=int)
+    bfd_rows = [row for i in range(0, 4096, 1024) for row in bfd.pack(lengths[i : i + 1024])]
+    assert efficiency(bfd_rows, 8192) < efficiency(rows, 8192)
+
+
+def test_packer_shuffles_rows_with_the_given_generator():
+    lengths = np.random.default_rng(2).integers(1, 900, size=200).tolist()
+    packer = SequencePacker(1000, length=int)
+    plain = packer.pack(lengths)
+    assert plain == [[lengths[i] for i in row] for row in pack_lengths(lengths, 1000)]
+    shuffled = packer.pack(lengths, np.random.default_rng(3))
+    assert shuffled != plain and sorted(shuffled) == sorted(plain)
+    assert shuffled == packer.pack(lengths, np.random.default_rng(3))  # a regenerated round matches
+    with pytest.raises(ValueError, match="unknown packing strategy 'ffd'"):
+        SequencePacker(1000, strategy="ffd")

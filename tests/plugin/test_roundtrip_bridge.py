@@ -3,13 +3,13 @@
 import numpy as np
 import torch
 
-from omnisat_train.generation import predict_actions
-from omnisat_train.loss import LossConfig, LossMetrics, TargetCounts, vla_loss
-from omnisat_train.packing import PackingCollator, SequencePacker
-from omnisat_train.records import TokenType
-from omnisat_train.sequence import SampleBuilder, SampleConfig
-from omnisat_train.vision import ImageLayout
-from omnisat_train.vocab import add_action_tokens
+from omnisat_train.core.generation import predict_actions
+from omnisat_train.core.loss import LossConfig, LossMetrics, TargetCounts, vla_loss
+from omnisat_train.core.packing import PackingCollator, SequencePacker
+from omnisat_train.core.records import TokenType
+from omnisat_train.core.sequence import SampleBuilder, SampleConfig
+from omnisat_train.core.vision import ImageLayout
+from omnisat_train.core.vocab import add_action_tokens
 
 from .conftest import CODEBOOK, HORIZON, KEYFRAMES, tiny_emu3
 
@@ -34,11 +34,11 @@ def test_bridge_round_trip(text_tokenizer, action_tokenizer, bridge, bridge_epis
         assert len(s) == 1 + len(ep.instruction_ids) + 1 + len(KEYFRAMES) * n_views * view + packets
         assert (s.token_type == TokenType.VISUAL).sum() == len(KEYFRAMES) * n_views * 64
 
-    packer = SequencePacker(ROW, buffer_size=8)
-    rows = list(packer(samples))
-    assert len(rows) == 1 and len(rows[0]) == 3 and packer.stats.efficiency > 0.97
+    rows = SequencePacker(ROW).pack(samples)
+    assert len(rows) == 1 and len(rows[0]) == 3
     batch = PackingCollator(ROW, pad_id=text_tokenizer.pad_token_id)(rows)
     assert batch.input_ids.shape == (1, ROW) and batch.seq_lens == [[len(s) for s in rows[0]]]
+    assert batch.efficiency > 0.97
 
     # A few optimizer steps on the packed batch: the loss is finite, every term present, and it goes down.
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)

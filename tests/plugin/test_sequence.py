@@ -5,10 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from omnisat_train.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode, TokenType
-from omnisat_train.sequence import SampleBuilder, SampleConfig, Targets
-from omnisat_train.vision import ImageLayout
-from omnisat_train.vocab import ActionVocabMismatchError, add_action_tokens
+from omnisat_train.core.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode, TokenType
+from omnisat_train.core.sequence import SampleBuilder, SampleConfig, Targets
+from omnisat_train.core.vision import ImageLayout
+from omnisat_train.core.vocab import ActionVocabMismatchError, add_action_tokens
 
 from .conftest import CODEBOOK, tiny_emu3
 

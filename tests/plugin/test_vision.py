@@ -5,8 +5,8 @@ import pytest
 import torch
 from transformers import Emu3VQVAE
 
-from omnisat_train.records import TokenType
-from omnisat_train.vision import EMU3_CODEBOOK_SIZE, ImageLayout, VQImageEncoder, vq_encode
+from omnisat_train.core.records import TokenType
+from omnisat_train.core.vision import EMU3_CODEBOOK_SIZE, ImageLayout, VQImageEncoder, vq_encode
 
 from .conftest import CODEBOOK
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 from transformers import Emu3ForCausalLM, PreTrainedTokenizerFast
 
-from omnisat_train.vocab import (
+from omnisat_train.core.vocab import (
     ACTION_END,
     ACTION_START,
     ACTION_VOCAB_FILE,

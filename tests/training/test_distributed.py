@@ -25,6 +25,14 @@ ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 300  # imports + (first time) DeepSpeed's ~30 s shm-op JIT build + a few steps, per launch
 
 
+def smoke_config(args: list[str]):
+    """The recipe config of ``args`` on the smoke shards (built once, reused: every rank may call it)."""
+    from omnisat_train.smoke.prepare import with_smoke_data
+    from omnisat_train.training.registry import parse_cli
+
+    return with_smoke_data(parse_cli(args))
+
+
 def cfg_args(smoke: str, out: str, *extra: str, seq_len: int = 512) -> list[str]:
     return [
         "--output_dir", out, "--data.shard_dir", smoke, "--eval.holdout_episodes", "1", "--eval.every_steps", "0",
@@ -34,7 +42,7 @@ def cfg_args(smoke: str, out: str, *extra: str, seq_len: int = 512) -> list[str]
 
 def fixed_rows(run, n: int = 8):
     """``n`` packed rows of real robot and human samples (uneven target counts), the same for any world size."""
-    from omnisat_train.packing import pack_lengths
+    from omnisat_train.core.packing import pack_lengths
 
     eps = [src[i] for src in run.loader.sources for i in range(3)]
     samples = [s for ep in eps for s in run.builder.build(ep)]
@@ -71,13 +79,12 @@ def one_step(run, micro_rows):
 def _worker(mode: str, out: str, smoke: str, *overrides: str) -> None:
     import torch
 
-    from omnisat_train.training.config import parse_cli
     from omnisat_train.training.trainer import Trainer, train
 
     rank = int(os.environ["RANK"])
     report: dict = {}
     if mode == "ddp":
-        cfg = parse_cli(cfg_args(smoke, out, "--train.micro_batch_size", "2", "--train.global_batch_size", "8",
+        cfg = smoke_config(cfg_args(smoke, out, "--train.micro_batch_size", "2", "--train.global_batch_size", "8",
                                  "--distributed.expected_world_size", "2"))  # fmt: skip
         run = Trainer(cfg)  # raises unless accelerate really runs 2 processes
         assert torch.distributed.get_world_size() == 2 and run.accelerator.num_processes == 2
@@ -98,7 +105,7 @@ def _worker(mode: str, out: str, smoke: str, *overrides: str) -> None:
 
         recipe = get_config("cpu_smoke")
         stage = {"zero2_trace": "2", "zero3_trace": "3"}[mode]
-        cfg = parse_cli(cfg_args(
+        cfg = smoke_config(cfg_args(
             smoke, out, "--distributed.deepspeed_config", str(ROOT / "launch" / f"ds_zero{stage}.json"),
             "--train.mixed_precision", "bf16", "--train.max_steps", "10", "--distributed.expected_world_size", "2",
             *overrides, seq_len=recipe.data.seq_len,
@@ -119,7 +126,7 @@ def _worker(mode: str, out: str, smoke: str, *overrides: str) -> None:
         report.update(status=result.status, losses=result.losses, micro_batch_size=cfg.train.micro_batch_size)
     else:
         stage = {"zero2": "2", "zero3": "3"}[mode]
-        cfg = parse_cli(cfg_args(
+        cfg = smoke_config(cfg_args(
             smoke, out, "--distributed.deepspeed_config", str(ROOT / "launch" / f"ds_zero{stage}.json"),
             "--train.mixed_precision", "bf16", "--train.max_steps", "2", "--train.micro_batch_size", "1",
             "--train.global_batch_size", "4", "--eval.every_steps", "2", "--checkpoint.every_steps", "2",
@@ -150,7 +157,7 @@ def _ranks() -> float:
 
 @pytest.fixture(scope="session")
 def smoke_dir(tmp_path_factory) -> Path:
-    from omnisat_train.smoke import build_smoke_shards
+    from omnisat_train.smoke.build import build_smoke_shards
 
     root = tmp_path_factory.getbasetemp() / "omnisat_smoke"
     build_smoke_shards(root)
@@ -177,7 +184,6 @@ def test_two_rank_ddp_equals_one_rank_with_twice_the_micro_batch(smoke_dir, tmp_
     from accelerate.state import AcceleratorState, GradientState
     from safetensors.torch import load_file
 
-    from omnisat_train.training.config import parse_cli
     from omnisat_train.training.trainer import Trainer
 
     (tmp_path / "two").mkdir()
@@ -191,11 +197,11 @@ def test_two_rank_ddp_equals_one_rank_with_twice_the_micro_batch(smoke_dir, tmp_
     try:
         args = cfg_args(str(smoke_dir), str(tmp_path / "one"), "--train.micro_batch_size", "4",
                         "--train.global_batch_size", "8")  # fmt: skip
-        run = Trainer(parse_cli(args))
+        run = Trainer(smoke_config(args))
         assert run.launch["num_processes"] == 1 and run.accelerator.gradient_accumulation_steps == 2
         rows = fixed_rows(run)
         # Ground truth: the loss of all 8 rows as one batch, plain backward, no accelerate, no division.
-        from omnisat_train.loss import TargetCounts, vla_loss
+        from omnisat_train.core.loss import TargetCounts, vla_loss
 
         module = run.accelerator.unwrap_model(run.model)
         whole = run.collate(rows)

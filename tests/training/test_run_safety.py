@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from omnisat_train.smoke.prepare import with_smoke_data
 from omnisat_train.training import trainer
 from omnisat_train.training.config import TrainConfig
 from omnisat_train.training.metrics import read_metrics_jsonl
@@ -91,9 +92,9 @@ def test_resume_applies_safe_changes_and_refuses_breaking_ones(smoke_dir, tmp_pa
 def test_a_2048_id_action_vocabulary_starts_with_wandb_offline(smoke_dir, tmp_path):
     """The default OmniSAT vocabulary (2048) is over wandb's 512-bin histogram limit; the run-start logging
     bins it instead of crashing before step 1."""
-    from omnisat_train.embodiment import load_embodiment_specs
-    from omnisat_train.pretokenize import read_spec_episodes
-    from omnisat_train.smoke import SMOKE_SPECS, smoke_omnisat_config
+    from omnisat_train.data.embodiment import load_embodiment_specs
+    from omnisat_train.data.pretokenize import read_spec_episodes
+    from omnisat_train.smoke.build import SMOKE_SPECS, smoke_omnisat_config
     from omnisat_train.tokenizer.omnisat import EmbodimentData, OmniSATTokenizer
 
     specs = load_embodiment_specs(SMOKE_SPECS)
@@ -102,7 +103,8 @@ def test_a_2048_id_action_vocabulary_starts_with_wandb_offline(smoke_dir, tmp_pa
     tok = OmniSATTokenizer.fit(data, config=config, progress=False)
     assert tok.vocab_size == 2048
 
-    result = trainer.train(smoke_cfg(smoke_dir, tmp_path, "--train.max_steps", "1"), action_tokenizer=tok)
+    cfg = smoke_cfg(smoke_dir, tmp_path, "--train.max_steps", "1", action_tokenizer=tok)
+    result = trainer.train(cfg, action_tokenizer=tok)
     assert result.status == "completed" and math.isfinite(result.losses[0])
     start = next(r for r in read_metrics_jsonl(tmp_path / "cpu_smoke" / "metrics.jsonl") if r["step"] == 0)
     assert start["tokenizer/vocab_size"] == 2048 and 0 < start["codebook/usage/action/robot"] <= 1
@@ -168,6 +170,8 @@ def test_sigterm_to_the_process_group_under_accelerate_launch(smoke_dir, tmp_pat
 
     # Requeued: the same command with --resume continues from that checkpoint.
     resumed = trainer.train(
-        parse_cli([*_launch_args(tmp_path, smoke_dir), "--resume", "--train.max_steps", str(step + 1)])
+        with_smoke_data(
+            parse_cli([*_launch_args(tmp_path, smoke_dir), "--resume", "--train.max_steps", str(step + 1)])
+        )
     )
     assert resumed.status == "completed" and resumed.step == step + 1 and len(resumed.losses) == 1

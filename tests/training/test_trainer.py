@@ -17,6 +17,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from omnisat_train.smoke.prepare import with_smoke_data
 from omnisat_train.training import step as step_module
 from omnisat_train.training import trainer
 from omnisat_train.training.checkpoint import find_latest_checkpoint, read_manifest
@@ -28,15 +29,15 @@ ROOT = Path(__file__).resolve().parents[2]
 STEPS = 4
 
 
-def smoke_cfg(smoke_dir: Path, out: Path, *args: str):
+def smoke_cfg(smoke_dir: Path, out: Path, *args: str, action_tokenizer=None):
     """cpu_smoke, shrunk: 4 steps of 2 micro-batches x 2 packed rows of 512 tokens, one episode per embodiment
-    held back, metrics every step, checkpoints every 2 steps."""
-    return parse_cli([
+    held back, metrics every step, checkpoints every 2 steps; on the smoke shards (of ``action_tokenizer``)."""
+    return with_smoke_data(parse_cli([
         "--output_dir", str(out), "--data.shard_dir", str(smoke_dir), "--train.max_steps", str(STEPS),
         "--train.micro_batch_size", "2", "--train.global_batch_size", "4", "--train.warmup_steps", "1",
         "--eval.every_steps", "0", "--eval.holdout_episodes", "1", "--checkpoint.every_steps", "2",
         "--logging.every_steps", "1", "--logging.wandb_mode", "offline", "--data.seq_len", "512", *args,
-    ])  # fmt: skip
+    ]), action_tokenizer)  # fmt: skip
 
 
 def sigterm_at(step: int):
@@ -101,9 +102,9 @@ def test_sigterm_then_resume_continues_exactly(smoke_dir, tmp_path, straight):
 def test_checkpoint_tree_loads_for_inference(straight):
     from transformers import Emu3ForCausalLM, PreTrainedTokenizerFast
 
-    from omnisat_train.generation import predict_actions
+    from omnisat_train.core.generation import predict_actions
+    from omnisat_train.core.vocab import ActionVocab
     from omnisat_train.training.data import load_action_tokenizer
-    from omnisat_train.vocab import ActionVocab
 
     ckpt = straight.checkpoint
     assert ckpt.name == f"{STEPS:06d}" and find_latest_checkpoint(ckpt.parents[1]) == ckpt
@@ -267,9 +268,9 @@ def test_local_checkpoint_directory_is_the_same_code_path(smoke_dir, tmp_path, s
 
 def test_another_action_tokenizer_gets_its_own_shards(smoke_dir, tmp_path):
     """The loop takes any ActionTokenizer; the smoke episodes are pretokenized for it, keyed by content hash."""
-    from omnisat_train.embodiment import load_embodiment_specs
-    from omnisat_train.pretokenize import read_spec_episodes
-    from omnisat_train.smoke import SMOKE_SPECS, smoke_omnisat_config
+    from omnisat_train.data.embodiment import load_embodiment_specs
+    from omnisat_train.data.pretokenize import read_spec_episodes
+    from omnisat_train.smoke.build import SMOKE_SPECS, smoke_omnisat_config
     from omnisat_train.tokenizer.omnisat import EmbodimentData, OmniSATTokenizer
 
     specs = load_embodiment_specs(SMOKE_SPECS)
@@ -280,7 +281,8 @@ def test_another_action_tokenizer_gets_its_own_shards(smoke_dir, tmp_path):
     default = json.loads((smoke_dir / "smoke.json").read_text())["artifacts"]["action_tokenizer_hash"]
     assert other.content_hash != default
 
-    result = trainer.train(smoke_cfg(smoke_dir, tmp_path), action_tokenizer=other, on_step=sigterm_at(1))
+    result = trainer.train(smoke_cfg(smoke_dir, tmp_path, action_tokenizer=other), action_tokenizer=other,
+                           on_step=sigterm_at(1))  # fmt: skip
     assert result.step == 1 and math.isfinite(result.losses[0])
     own = smoke_dir / "tokenized" / other.content_hash
     for emb in ("robot", "human"):

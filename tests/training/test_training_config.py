@@ -209,8 +209,8 @@ def test_run_dir_and_cross_field_checks():
 
 
 def test_the_recipe_loss_config_is_the_plugin_core_one():
-    from omnisat_train.loss import LossConfig
-    from omnisat_train.sequence import Targets
+    from omnisat_train.core.loss import LossConfig
+    from omnisat_train.core.sequence import Targets
 
     # One LossConfig: the recipe's field is the core's type, with the paper's λ as defaults.
     assert get_config("emu3_8b").loss == LossConfig() and (

@@ -1,4 +1,4 @@
-"""Webdataset tar shards of :class:`~omnisat_train.records.TokenizedEpisode`: one shard set per embodiment.
+"""Webdataset tar shards of :class:`~omnisat_train.core.records.TokenizedEpisode`: one shard set per embodiment.
 
 A shard set is a folder::
 
@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 import webdataset as wds
 
-from omnisat_train.records import FrameTokens, TokenizedEpisode
+from omnisat_train.core.records import FrameTokens, TokenizedEpisode
 
 log = logging.getLogger(__name__)
 

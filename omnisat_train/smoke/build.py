@@ -1,4 +1,4 @@
-"""The CPU smoke dataset: pretokenized shards built by one call from the real episodes bundled in ``data/smoke/``.
+"""The CPU smoke dataset: pretokenized shards built by one call from the real episodes bundled in ``omnisat_train/smoke/data/``.
 
 ``build_smoke_shards(out_dir)`` fits everything a smoke run needs, from the bundled data only (no Hub), and
 pretokenizes into ``out_dir``::
@@ -29,12 +29,13 @@ from typing import Any
 import torch
 
 from omnisat_train.atomic import atomic_directory
-from omnisat_train.embodiment import EmbodimentSpec, load_embodiment_specs
-from omnisat_train.pretokenize import Tokenizers, pretokenize, read_spec_episodes
-from omnisat_train.shards import atomic_write_json
+from omnisat_train.data.embodiment import EmbodimentSpec, load_embodiment_specs
+from omnisat_train.data.pretokenize import Tokenizers, pretokenize, read_spec_episodes
+from omnisat_train.data.shards import atomic_write_json
+from omnisat_train.smoke import DATA_DIR
 
-#: The bundled raw episodes (a repo checkout; see data/smoke/README.md for sources and licenses).
-SMOKE_DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "smoke"
+#: The bundled raw episodes (package data; see smoke/data/README.md for sources and licenses).
+SMOKE_DATA_DIR = DATA_DIR
 SMOKE_SPECS = SMOKE_DATA_DIR / "embodiments.yaml"
 MANIFEST = "smoke.json"
 #: Bump when the build changes what it produces: an old out_dir is then rebuilt instead of reused.
@@ -96,7 +97,7 @@ def _load_or_build_text_tokenizer(
 ):
     from transformers import PreTrainedTokenizerFast
 
-    from omnisat_train.text_tokenizer import train_instruction_tokenizer
+    from omnisat_train.smoke.text_tokenizer import train_instruction_tokenizer
 
     if (path / "tokenizer.json").is_file():
         return PreTrainedTokenizerFast.from_pretrained(path)
@@ -170,7 +171,7 @@ def build_smoke_shards(
     out_dir: str | Path, *, episodes_per_shard: int = 4, progress: bool = False
 ) -> SmokeArtifacts:
     """Build (or reuse) the pretokenized smoke dataset in ``out_dir``; returns its paths. Single process."""
-    from omnisat_train.vision import VQImageEncoder
+    from omnisat_train.core.vision import VQImageEncoder
 
     out = Path(out_dir).resolve()
     done = load_smoke_artifacts(out)
@@ -233,16 +234,16 @@ def _clear_other_version(out: Path) -> None:
 def smoke_sample_builder(artifacts: SmokeArtifacts, max_length: int = 8192):
     """``(text_tokenizer, SampleBuilder)`` for the smoke shards, without a model.
 
-    The action vocab is the one :func:`omnisat_train.vocab.add_action_tokens` gives a model whose embedding has
+    The action vocab is the one :func:`omnisat_train.core.vocab.add_action_tokens` gives a model whose embedding has
     ``len(text_tokenizer)`` rows (no row padding): action ids, ``<|action start|>``/``<|action end|>``, one tag
     per embodiment. The training recipe gets the same from ``add_action_tokens`` on its model.
     """
     from transformers import PreTrainedTokenizerFast
 
-    from omnisat_train.sequence import SampleBuilder, SampleConfig
+    from omnisat_train.core.sequence import SampleBuilder, SampleConfig
+    from omnisat_train.core.vision import ImageLayout
+    from omnisat_train.core.vocab import ActionVocab
     from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
-    from omnisat_train.vision import ImageLayout
-    from omnisat_train.vocab import ActionVocab
 
     text = PreTrainedTokenizerFast.from_pretrained(artifacts.text_tokenizer)
     action = OmniSATTokenizer.from_pretrained(artifacts.action_tokenizer)

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from omnisat_train.records import TokenType
+from omnisat_train.core.records import TokenType
 
 # Emu3's own ids (BAAI tokenizer: Qwen's tiktoken BPE + specials; see ../docs or the Emu3 tokenizer files).
 EMU3_VISUAL_OFFSET = 151854  # <|visual token 000000|>

@@ -45,7 +45,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from omnisat_train.packing import PackedBatch
+from omnisat_train.core.packing import PackedBatch
 
 KINDS = ("vis", "act")
 
@@ -74,7 +74,7 @@ class LossConfig:
 
     def sample_targets(self) -> dict[str, Any]:
         """``SampleConfig.targets``: the embodiments whose vision loss is switched off."""
-        from omnisat_train.sequence import Targets
+        from omnisat_train.core.sequence import Targets
 
         return {embodiment: Targets(vision=False) for embodiment in self.vision_loss_off}
 

@@ -1,9 +1,9 @@
 """The interleaved sample builder: a tokenized episode -> model-id samples with token types and target masks.
 
 A sample is ``[bos, system, instruction, <|embodiment e|>, (vis_t, act_t) for t in frames]`` where ``vis_t`` is the
-Emu3 image layout of every camera view of keyframe t (see :mod:`omnisat_train.vision`) and ``act_t`` is the action
+Emu3 image layout of every camera view of keyframe t (see :mod:`omnisat_train.core.vision`) and ``act_t`` is the action
 packet ``<|action start|> ids <|action end|>`` of the chunk that follows frame t. Every token carries its
-:class:`~omnisat_train.records.TokenType` and the sample's ``embodiment_id``; two boolean masks say which tokens are
+:class:`~omnisat_train.core.records.TokenType` and the sample's ``embodiment_id``; two boolean masks say which tokens are
 targets of the vision loss (VQ codes) and of the action loss (action ids and the closing ``<|action end|>``, so the
 model learns where a packet stops; ``<|action start|>`` is forced at inference and not a target).
 
@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from omnisat_train.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode, TokenType
-from omnisat_train.vision import ImageLayout
-from omnisat_train.vocab import ActionVocab, ActionVocabMismatchError
+from omnisat_train.core.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode, TokenType
+from omnisat_train.core.vision import ImageLayout
+from omnisat_train.core.vocab import ActionVocab, ActionVocabMismatchError
 
 EMU3_BOS = 151849  # <|extra_203|>
 
@@ -222,7 +222,7 @@ class SampleBuilder:
     ) -> np.ndarray:
         """Inference prompt: prefix, past frames with their packets, the current views, ``<|action start|>``.
 
-        The model continues it with an action packet (:func:`omnisat_train.generation.predict_actions`).
+        The model continues it with an action packet (:func:`omnisat_train.core.generation.predict_actions`).
         """
         pre_ids, _ = self.prefix(instruction_ids, embodiment)
         past = [self.frame(f)[0] for f in history]

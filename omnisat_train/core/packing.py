@@ -16,25 +16,27 @@ sample is never a label, so nothing is predicted across a sample boundary.
 
 Bin packing: best-fit-decreasing (BFD) and a subset-sum "minimum bin slack" packer (each new row takes the longest
 sample left plus the subset of the others that fills it best, found with a bitset DP); ``auto`` keeps whichever
-needs fewer rows. :class:`SequencePacker` does this over a stream with a bounded buffer and gives rows that came
-out less full than ``min_fill`` one more round in the buffer.
+needs fewer rows. :class:`SequencePacker` packs one group of samples (a *round*) at a time and can shuffle the rows
+it makes: the mixing loader packs every round of draws with it (what training sees), evaluation its held-back
+samples, the benchmark its synthetic lengths.
 """
 
 from __future__ import annotations
 
 import bisect
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, TypeVar
 
 import numpy as np
 import torch
 
-from omnisat_train.sequence import Sample
+from omnisat_train.core.sequence import Sample
 
 IGNORE_INDEX = -100
 T = TypeVar("T")
 Strategy = Literal["bfd", "subset_sum", "auto"]
+STRATEGIES: tuple[Strategy, ...] = ("bfd", "subset_sum", "auto")
 FLASH_IMPLEMENTATIONS = ("flash_attention_2", "flash_attention_3")
 
 
@@ -106,93 +108,37 @@ def pack_lengths(lengths: Sequence[int], capacity: int, strategy: Strategy = "au
     if strategy == "auto":
         a, b = _bfd(lengths, capacity), _subset_sum(lengths, capacity)
         return b if len(b) < len(a) else a
-    raise ValueError(f"unknown packing strategy {strategy!r} (bfd, subset_sum, auto)")
-
-
-@dataclass
-class PackingStats:
-    """Running totals of a packer: efficiency = real tokens / row capacity."""
-
-    capacity: int
-    rows: int = 0
-    samples: int = 0
-    tokens: int = 0
-
-    @property
-    def efficiency(self) -> float:
-        """Non-pad fraction of all emitted rows."""
-        return self.tokens / (self.rows * self.capacity) if self.rows else 0.0
-
-    def add(self, row_lengths: Sequence[int]) -> None:
-        self.rows += 1
-        self.samples += len(row_lengths)
-        self.tokens += int(sum(row_lengths))
-
-    def to_dict(self) -> dict[str, float]:
-        return {
-            "capacity": self.capacity,
-            "rows": self.rows,
-            "samples": self.samples,
-            "tokens": self.tokens,
-            "efficiency": self.efficiency,
-        }
+    raise ValueError(f"unknown packing strategy {strategy!r} ({', '.join(STRATEGIES)})")
 
 
 class SequencePacker:
-    """Packs a stream of samples into rows of ``seq_len`` tokens (lists of samples), with a bounded buffer.
+    """Packs a round of samples into rows of at most ``seq_len`` tokens (every sample exactly once, never cut).
 
-    Samples are anything with a length in tokens (``length``, default ``len``): :class:`Sample` in training.
-
-    Every ``buffer_size`` samples are packed together. A row filled below ``min_fill`` goes back to the buffer
-    once (its samples get a second chance with fresh ones); the second time it is emitted as it is, so no sample
-    waits more than two rounds. The last rows of the stream are emitted whatever their fill. ``stats`` reports
-    the efficiency of everything emitted so far.
+    Samples are anything with a length in tokens (``length``, default ``len``): :class:`Sample` in training. A
+    round is packed as a whole (:func:`pack_lengths`), so the rows are a pure function of the round's lengths and
+    the generator: a resumed loader regenerates a round's rows exactly.
     """
 
     def __init__(
-        self,
-        seq_len: int,
-        *,
-        buffer_size: int = 1024,
-        min_fill: float = 0.99,
-        strategy: Strategy = "auto",
-        length: Callable[[T], int] = len,
+        self, seq_len: int, *, strategy: Strategy = "auto", length: Callable[[T], int] = len
     ) -> None:
-        if buffer_size < 1 or not 0.0 <= min_fill <= 1.0:
-            raise ValueError(f"SequencePacker: bad buffer_size={buffer_size} / min_fill={min_fill}")
+        if seq_len < 1:
+            raise ValueError(f"SequencePacker: seq_len must be >= 1, got {seq_len}")
+        if strategy not in STRATEGIES:
+            raise ValueError(f"unknown packing strategy {strategy!r} ({', '.join(STRATEGIES)})")
         self.seq_len = seq_len
-        self.buffer_size = buffer_size
-        self.min_fill = min_fill
         self.strategy: Strategy = strategy
         self.length = length
-        self.stats = PackingStats(seq_len)
 
-    def _emit(self, row: list[T]) -> list[T]:
-        self.stats.add([self.length(s) for s in row])
-        return row
+    def pack(self, samples: Sequence[T], rng: np.random.Generator | None = None) -> list[list[T]]:
+        """The rows of ``samples``; in packing order, or in the order of ``rng.permutation`` when given.
 
-    def __call__(self, samples: Iterable[T]) -> Iterator[list[T]]:
-        buffer: list[tuple[T, bool]] = []  # (sample, already waited a round)
-        it = iter(samples)
-        exhausted = False
-        while not exhausted or buffer:
-            while not exhausted and len(buffer) < self.buffer_size:
-                try:
-                    buffer.append((next(it), False))
-                except StopIteration:
-                    exhausted = True
-            if not buffer:
-                return
-            lengths = [self.length(s) for s, _ in buffer]
-            rows = pack_lengths(lengths, self.seq_len, self.strategy)
-            keep: list[tuple[T, bool]] = []
-            for row in rows:
-                fill = sum(lengths[i] for i in row) / self.seq_len
-                if exhausted or fill >= self.min_fill or any(buffer[i][1] for i in row):
-                    yield self._emit([buffer[i][0] for i in row])
-                else:
-                    keep.extend((buffer[i][0], True) for i in row)
-            buffer = keep
+        Bin packing makes the rows of the longest samples first; a loader that feeds rows in that order gives the
+        model all long (e.g. image-heavy) samples early in each round, hence the shuffle.
+        """
+        rows = pack_lengths([self.length(s) for s in samples], self.seq_len, self.strategy)
+        order = range(len(rows)) if rng is None else rng.permutation(len(rows))
+        return [[samples[i] for i in rows[r]] for r in order]
 
 
 # ----------------------------------------------------------------------------------------------------- collation
@@ -211,7 +157,7 @@ class PackedBatch:
     act_mask: torch.Tensor
     """``[B, L]`` bool: labels of the action loss."""
     token_type: torch.Tensor
-    """``[B, L]`` int8 :class:`~omnisat_train.records.TokenType` (padding: SPECIAL)."""
+    """``[B, L]`` int8 :class:`~omnisat_train.core.records.TokenType` (padding: SPECIAL)."""
     embodiment_id: torch.Tensor
     """``[B, L]`` long index into ``ActionVocab.embodiments``; -1 on padding."""
     seq_lens: list[list[int]]

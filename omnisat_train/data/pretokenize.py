@@ -16,7 +16,7 @@ How the work is cut, and why that makes it resumable:
   episode ids); resuming with anything different is refused instead of mixing two tokenizations in one set. The
   VQ identity is its weights and code-changing config values, not the folder it was loaded from.
 - Each journal entry is also the shard's index: per sample its key, episode id, token counts and a CRC-32
-  of every member, which the readers verify (see :mod:`omnisat_train.shards`).
+  of every member, which the readers verify (see :mod:`omnisat_train.data.shards`).
 - Once every shard is done, :func:`finalize_shard_set` writes ``meta.json`` (counts, content hash, spec, shard
   list) and ``report.json`` (every skipped episode with its reason).
 
@@ -41,10 +41,9 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from omnisat_train.embodiment import EmbodimentSpec
-from omnisat_train.episodes.episode import Episode
-from omnisat_train.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode
-from omnisat_train.shards import (
+from omnisat_train.core.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode
+from omnisat_train.data.embodiment import EmbodimentSpec
+from omnisat_train.data.shards import (
     CHECKSUM,
     SHARD_FORMAT,
     ShardFormatError,
@@ -53,6 +52,7 @@ from omnisat_train.shards import (
     read_journal,
     write_shard,
 )
+from omnisat_train.episodes.episode import Episode
 from omnisat_train.tokenizer.normalize import NormStats, RunningStats
 
 log = logging.getLogger(__name__)
@@ -62,7 +62,7 @@ log = logging.getLogger(__name__)
 
 
 class FrameTokenizer(Protocol):
-    """Camera frames -> VQ grids: :class:`omnisat_train.vision.VQImageEncoder` is the implementation."""
+    """Camera frames -> VQ grids: :class:`omnisat_train.core.vision.VQImageEncoder` is the implementation."""
 
     def encode(self, images: np.ndarray) -> Sequence[np.ndarray]:
         """``[N, H, W, 3]`` uint8 RGB -> ``N`` integer ``[h, w]`` codebook-index grids."""
@@ -663,8 +663,8 @@ def load_tokenizers(action_tokenizer: str | Path, text_tokenizer: str | Path, vq
     ``device`` (default: this process's GPU when there is one)."""
     from transformers import AutoTokenizer, Emu3VQVAE
 
+    from omnisat_train.core.vision import VQImageEncoder
     from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
-    from omnisat_train.vision import VQImageEncoder
 
     if device is None:
         local = int(os.environ.get("LOCAL_RANK", "0"))
@@ -695,7 +695,7 @@ def run_pretokenize(
     progress: bool = True,
 ) -> dict[str, dict[str, Any]]:
     """What ``recipes/pretokenize.py`` runs: every (or the named) embodiment of a spec file, on this process's share."""
-    from omnisat_train.embodiment import load_embodiment_specs
+    from omnisat_train.data.embodiment import load_embodiment_specs
 
     specs = load_embodiment_specs(specs_file)
     if embodiments:

@@ -38,13 +38,14 @@ import numpy as np
 import torch
 import yaml
 
-from omnisat_train.records import TokenizedEpisode
-from omnisat_train.shards import ShardFormatError, ShardSet
+from omnisat_train.core.packing import SequencePacker, Strategy
+from omnisat_train.core.records import TokenizedEpisode
+from omnisat_train.data.shards import ShardFormatError, ShardSet
 
 log = logging.getLogger(__name__)
 
-#: Mixture tables that ship with the repo (a checkout or an editable install).
-MIXTURE_DIR = Path(__file__).resolve().parents[1] / "data_mixing"
+#: Mixture tables that ship with the package (``data_mixing/`` at the repo root links to them).
+MIXTURE_DIR = Path(__file__).resolve().parent / "mixtures"
 STATE_VERSION = 1
 #: Source choices are generated this many at a time per consumer (one generator per block).
 CHOICE_BLOCK = 4096
@@ -118,13 +119,16 @@ class Mixture:
 
 
 def load_mixture(name_or_path: str | Path) -> Mixture:
-    """A mixture by name (``data_mixing/<name>.yaml``) or by path to a YAML file."""
+    """A mixture by path to a YAML file, or by the name of a table that ships with the package
+    (``omnisat_train/data/mixtures/<name>.yaml``, linked from ``data_mixing/``)."""
     p = Path(name_or_path)
     if p.suffix not in (".yaml", ".yml"):
         p = MIXTURE_DIR / f"{name_or_path}.yaml"
     if not p.is_file():
         known = sorted(q.stem for q in MIXTURE_DIR.glob("*.yaml")) if MIXTURE_DIR.is_dir() else []
-        raise FileNotFoundError(f"mixture {name_or_path!r} not found ({p}); known mixtures: {known}")
+        raise FileNotFoundError(
+            f"mixture {name_or_path!r} not found ({p}); bundled mixtures: {known}, or pass the path of a .yaml table"
+        )
     doc = yaml.safe_load(p.read_text())
     if not isinstance(doc, dict):
         raise ValueError(f"{p}: a mixture file must be a mapping with 'sources'")
@@ -329,7 +333,7 @@ class MixtureStream:
 
 @dataclass
 class Packing:
-    """How a consumer turns draws into packed batches (B's sample builder and packer)."""
+    """How a consumer turns draws into packed batches: the sample builder, the packer's settings, the collator."""
 
     build: Callable[[TokenizedEpisode], list[Any]]
     """Episode -> samples (``SampleBuilder.build``); samples have ``len()`` in tokens."""
@@ -343,8 +347,8 @@ class Packing:
     """Rows per micro-batch."""
     episodes_per_round: int = 256
     """Draws packed together: a larger round packs tighter; a resume re-reads at most one round."""
-    strategy: str = "auto"
-    """``pack_lengths`` strategy (bfd, subset_sum, auto)."""
+    strategy: Strategy = "auto"
+    """:class:`~omnisat_train.core.packing.SequencePacker` strategy (bfd, subset_sum, auto)."""
 
 
 @dataclass
@@ -360,6 +364,10 @@ class BatchInfo:
     """Non-pad tokens per embodiment (packed mode)."""
 
 
+def _sample_length(drawn: tuple[Any, str]) -> int:
+    return len(drawn[0])
+
+
 class ConsumerBatches:
     """One consumer's batches: ``batch_size`` episodes at a time, or packed rows when ``packing`` is given."""
 
@@ -369,11 +377,15 @@ class ConsumerBatches:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.stream, self.role, self.batch_size, self.packing = stream, role, batch_size, packing
+        self.packer = (
+            None
+            if packing is None
+            else SequencePacker(packing.seq_len, strategy=packing.strategy, length=_sample_length)
+        )
         self.round_start: dict[str, Any] = stream.state_dict()
         self.rows_done = 0  # rows of the current round already emitted
-        self._rows: list[
-            tuple[list[Any], list[str]]
-        ] = []  # queued rows of the current round, with embodiments
+        # Queued rows of the current round, each with the embodiments of its samples.
+        self._rows: list[tuple[list[Any], list[str]]] = []
 
     def state_dict(self) -> dict[str, Any]:
         if self.packing is None:
@@ -391,25 +403,16 @@ class ConsumerBatches:
 
     def _next_round(self) -> None:
         """Draw one round, pack it, queue its rows (deterministic given the stream state)."""
-        from omnisat_train.packing import pack_lengths
-
-        p = self.packing
         self.round_start = self.stream.state_dict()
-        samples, embs = [], []
-        for _ in range(p.episodes_per_round):
-            d = next(self.stream)
-            for s in p.build(d.episode):
-                samples.append(s)
-                embs.append(d.episode.embodiment)
-        rows = pack_lengths([len(s) for s in samples], p.seq_len, p.strategy)
-        # Bin packing emits long samples first, so unshuffled rows would feed one embodiment early in each round
-        # and the other late. Shuffle them with a generator keyed by the round (a regenerated round matches).
+        drawn = []  # (sample, embodiment): the embodiment travels with its sample through the packer
+        for _ in range(self.packing.episodes_per_round):
+            episode = next(self.stream).episode
+            drawn.extend((s, episode.embodiment) for s in self.packing.build(episode))
+        # Rows shuffled by a generator keyed by the round: a regenerated round gives the same rows in the same order.
         rng = np.random.default_rng(
             [self.stream.seed, 0x726F77, self.stream.consumer, self.round_start["draws"]]
         )
-        self._rows = [
-            ([samples[i] for i in rows[r]], [embs[i] for i in rows[r]]) for r in rng.permutation(len(rows))
-        ]
+        self._rows = [([s for s, _ in row], [e for _, e in row]) for row in self.packer.pack(drawn, rng)]
 
     def __iter__(self) -> Iterator[tuple[Any, BatchInfo]]:
         return self

@@ -19,9 +19,9 @@ import torch
 from torch import nn
 from transformers import LogitsProcessor
 
+from omnisat_train.core.vocab import ActionVocab
 from omnisat_train.tokenizer.base import ActionTokenizer, DecodeResult
 from omnisat_train.tokenizer.grammar import PacketGrammar
-from omnisat_train.vocab import ActionVocab
 
 
 class ActionPacketLogitsProcessor(LogitsProcessor):
@@ -131,7 +131,7 @@ def predict_actions(
     """Generate one action packet after each prompt and decode it into a ``[horizon, D]`` chunk.
 
     Args:
-        model: the causal LM with the action vocab (:func:`~omnisat_train.vocab.add_action_tokens`).
+        model: the causal LM with the action vocab (:func:`~omnisat_train.core.vocab.add_action_tokens`).
         prompt_ids: ``[L]`` or ``[B, L]`` model ids, e.g. :meth:`SampleBuilder.prompt`; ``<|action start|>`` is
             appended when missing. Rows of a batch have the same length (no padding).
         action_vocab: the model's :class:`ActionVocab`; checked against ``action_tokenizer``.

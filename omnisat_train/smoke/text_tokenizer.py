@@ -4,7 +4,7 @@ The real model uses the BAAI Emu3 tokenizer (Qwen byte-level BPE + image special
 CPU smoke run the same *shape* is built from scratch with ``tokenizers``: byte-level BPE (every string encodes,
 nothing maps to unk), digits split one per token (Emu3 writes an image's ``"h*w"`` size as single digits), the Emu3
 special-token names, and ``<|visual token NNNNNN|>`` ids contiguous after the text vocabulary, so
-:meth:`omnisat_train.vision.ImageLayout.from_tokenizer` reads it like the real one.
+:meth:`omnisat_train.core.vision.ImageLayout.from_tokenizer` reads it like the real one.
 """
 
 from __future__ import annotations

@@ -1,0 +1,2 @@
+"""The data pipeline: embodiment specs, pretokenization into checksummed webdataset shards, and weighted,
+resumable embodiment mixing. Depends on the episodes, the tokenizer and the core."""
