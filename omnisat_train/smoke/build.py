@@ -41,7 +41,8 @@ MANIFEST = "smoke.json"
 #: Bump when the build changes what it produces: an old out_dir is then rebuilt instead of reused.
 #: 2: batch-independent OmniSAT encode (a few near-tie codes differ from version 1's shards).
 #: 3: shard format 2 (member checksums, id ranges in meta.json) and a path-independent VQ fingerprint.
-SMOKE_VERSION = 3
+#: 4: OmniSAT resamples chunks shorter than a piecewise-constant group's grid (the 5-step robot gripper's codes).
+SMOKE_VERSION = 4
 #: Written when a build starts: a partial build of another version is cleared, not resumed.
 BUILDING = "building.json"
 #: Everything a build writes under out_dir (``tokenized/`` holds the shards made with other action tokenizers).

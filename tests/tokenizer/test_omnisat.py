@@ -98,14 +98,16 @@ def test_ids_do_not_depend_on_the_batch():
     the data (many near-tie codewords). Last-bit differences of torch's batched spline fit flipped codes: 26 of 75
     chunks got other ids alone than in their batch.
     """
-    from omnisat_train.embodiment import load_embodiment_specs
+    from omnisat_train.data.embodiment import load_embodiment_specs
+    from omnisat_train.data.pretokenize import read_spec_episodes
     from omnisat_train.episodes.episode import Episode
-    from omnisat_train.pretokenize import read_spec_episodes
-    from omnisat_train.smoke import SMOKE_SPECS
+    from omnisat_train.smoke.build import SMOKE_SPECS
 
     spec = load_embodiment_specs(SMOKE_SPECS)["robot"]
     episodes = [e.actions for e in read_spec_episodes(spec) if isinstance(e, Episode)]
-    cfg = preset("tiny", num_ctrl=6, num_levels=4, chunk_len=5, steps=30, batch_size=1024, bpe_vocab_size=1024)
+    cfg = preset(
+        "tiny", num_ctrl=6, num_levels=4, chunk_len=5, steps=30, batch_size=1024, bpe_vocab_size=1024
+    )
     tok = OmniSATTokenizer.fit(episodes, spec.layout, cfg, embodiment="robot", progress=False)
     chunks = np.stack([e[i : i + 5] for e in episodes for i in range(0, len(e) - 4, 2)])
     batch = tok.encode(chunks, "robot")
