@@ -17,8 +17,8 @@ import logging
 import sys
 
 from omnisat_train.smoke.prepare import with_smoke_data
-from omnisat_train.training.checkpoint import PREEMPTED_EXIT_CODE
 from omnisat_train.training.launcher import report_exit_status
+from omnisat_train.training.preemption import PREEMPTED_EXIT_CODE
 from omnisat_train.training.registry import parse_cli
 from omnisat_train.training.trainer import train
 

@@ -4,6 +4,7 @@ read package data, never ``tests/`` or ``data/`` of a repo."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -19,7 +20,12 @@ def wheel_python(tmp_path_factory) -> Path:
     """A fresh venv with the built wheel installed (no deps); the already installed dependencies are visible through
     a .pth file (not the editable install of this checkout: a .pth line does not run the .pth files it points to)."""
     tmp = tmp_path_factory.mktemp("wheel")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", tmp, ROOT],
+    src = tmp / "src"  # built from a copy: the in-tree build/ and egg-info stay out of the checkout
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy2(ROOT / name, src / name)
+    shutil.copytree(ROOT / "omnisat_train", src / "omnisat_train", ignore=shutil.ignore_patterns("__pycache__"))
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", tmp, src],
                    check=True, cwd=tmp)  # fmt: skip
     wheel = next(tmp.glob("omnisat_train-*.whl"))
     venv = tmp / "venv"

@@ -1,4 +1,4 @@
-"""Atomic checkpoints in lerobot's layout, exact resume, and the preemption flag.
+"""Atomic checkpoints in lerobot's layout, and exact resume.
 
     <run>/checkpoints/
         000500/
@@ -36,58 +36,40 @@ save_state's second copy of the weights and its pickled RNG files). Under ZeRO-3
 
 from __future__ import annotations
 
-import json
 import os
-import random
 import re
 import shutil
-import signal
-import threading
 import time
-from collections.abc import Iterable, Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+
+from omnisat_train.training.state_files import (
+    CheckpointError,
+    _jsonable,
+    _load_optimizer,
+    _reading,
+    _save_optimizer,
+    _write_json,
+    load_rng_state,
+    read_json,
+    save_rng_state,
+)
 
 CHECKPOINTS = "checkpoints"
 PRETRAINED_MODEL = "pretrained_model"
 TRAINING_STATE = "training_state"
 MANIFEST = "omnisat_checkpoint.json"
 RUN_CONFIG = "train_config.json"
-#: Exit status after a signal-triggered checkpoint (EX_TEMPFAIL): launch/slurm_emu3_8b.sh requeues on it.
-PREEMPTED_EXIT_CODE = 75
 
 _STEP_DIR = re.compile(r"^\d{6,}$")
 _DS_TAG = "state"
 _RESERVED = {"config.json", "generation_config.json", "model.safetensors", "model.safetensors.index.json",
              MANIFEST, RUN_CONFIG}  # fmt: skip
-
-
-class CheckpointError(ValueError):
-    """A checkpoint file is missing, unreadable or malformed; the message names the file."""
-
-
-@contextmanager
-def _reading(path: str | os.PathLike) -> Iterator[None]:
-    """Any error while loading ``path`` becomes a :class:`CheckpointError` that names it."""
-    try:
-        yield
-    except CheckpointError:
-        raise
-    except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError, SafetensorError) as e:
-        raise CheckpointError(f"{path}: cannot load it ({type(e).__name__}: {e})") from e
-
-
-def read_json(path: str | os.PathLike) -> Any:
-    """A json file of a checkpoint; errors name the file."""
-    with _reading(path):
-        return json.loads(Path(path).read_text())
 
 
 @dataclass
@@ -289,118 +271,12 @@ def _write_extra(dest: Path, value: Any) -> None:
         raise TypeError(f"extra file {dest.name}: cannot write a {type(value).__name__}")
 
 
-def _write_json(path: Path, data: Any) -> None:
-    path.write_text(json.dumps(data, indent=2, sort_keys=True, allow_nan=False) + "\n")
-
-
-def _jsonable(data: Any, what: str) -> Any:
-    try:
-        return json.loads(json.dumps(data, allow_nan=False))
-    except (TypeError, ValueError) as e:
-        raise TypeError(f"{what} must be json-able (numbers, strings, lists, dicts): {e}") from None
-
-
 def _is_deepspeed_engine(accelerator: Any, model: Any) -> bool:
     if str(accelerator.distributed_type).split(".")[-1] != "DEEPSPEED":
         return False
     from deepspeed import DeepSpeedEngine
 
     return isinstance(model, DeepSpeedEngine)
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Optimizer state without pickle: tensors in safetensors, the rest in json (the lerobot way).
-
-
-def _save_optimizer(optimizer: Any, state_dir: Path) -> None:
-    sd = optimizer.state_dict()
-    tensors: dict[str, torch.Tensor] = {}
-    scalars: dict[str, Any] = {}
-    for idx, entry in sd["state"].items():
-        for key, value in entry.items():
-            if isinstance(value, torch.Tensor):
-                tensors[f"{idx}.{key}"] = value.detach().cpu().contiguous()
-            else:
-                scalars[f"{idx}.{key}"] = value
-    groups = []
-    for group in sd["param_groups"]:
-        tuples = sorted(k for k, v in group.items() if isinstance(v, tuple))
-        groups.append({**group, "__tuples__": tuples})
-    save_file(tensors, str(state_dir / "optimizer_state.safetensors"))
-    _write_json(state_dir / "optimizer_param_groups.json",
-                _jsonable({"param_groups": groups, "scalars": scalars}, "optimizer param groups"))  # fmt: skip
-
-
-def _load_optimizer(optimizer: Any, state_dir: Path) -> None:
-    with _reading(state_dir / "optimizer_state.safetensors"):
-        tensors = load_file(str(state_dir / "optimizer_state.safetensors"))
-    meta = read_json(state_dir / "optimizer_param_groups.json")
-    with _reading(state_dir / "optimizer_param_groups.json"):
-        _load_optimizer_state(optimizer, tensors, meta)
-
-
-def _load_optimizer_state(optimizer: Any, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
-    state: dict[int, dict[str, Any]] = {}
-    for flat, value in [*tensors.items(), *meta["scalars"].items()]:
-        idx, key = flat.split(".", 1)
-        state.setdefault(int(idx), {})[key] = value
-    groups = []
-    for group in meta["param_groups"]:
-        tuples = group.pop("__tuples__")
-        groups.append({k: (tuple(v) if k in tuples else v) for k, v in group.items()})
-    optimizer.load_state_dict({"state": state, "param_groups": groups})
-
-
-# --------------------------------------------------------------------------------------------------------------
-# RNG state without pickle
-
-
-def save_rng_state(path: str | os.PathLike) -> None:
-    """This process's python, numpy, torch (and CUDA) generator states, as one safetensors file."""
-    version, py_state, gauss = random.getstate()
-    name, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
-    tensors = {
-        "python": torch.tensor(py_state, dtype=torch.int64),
-        "numpy": torch.from_numpy(np_keys.astype(np.int64)),
-        "torch": torch.get_rng_state(),
-    }
-    if torch.cuda.is_available():
-        for i, s in enumerate(torch.cuda.get_rng_state_all()):
-            tensors[f"cuda.{i}"] = s
-    metadata = {
-        "python_version": str(version),
-        "python_gauss": json.dumps(gauss),
-        "numpy_name": name,
-        "numpy_pos": str(np_pos),
-        "numpy_has_gauss": str(np_has_gauss),
-        "numpy_gauss": repr(float(np_gauss)),
-    }
-    save_file(tensors, str(path), metadata=metadata)
-
-
-def load_rng_state(path: str | os.PathLike) -> None:
-    """Restore what :func:`save_rng_state` wrote (CUDA states only where the device count matches)."""
-    from safetensors import safe_open
-
-    with _reading(path):
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata()
-            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open is not a Mapping)
-        _restore_rng(meta, tensors)
-
-
-def _restore_rng(meta: dict[str, str], tensors: dict[str, torch.Tensor]) -> None:
-    random.setstate(
-        (int(meta["python_version"]), tuple(tensors["python"].tolist()), json.loads(meta["python_gauss"]))
-    )
-    np.random.set_state((meta["numpy_name"], tensors["numpy"].numpy().astype(np.uint32), int(meta["numpy_pos"]),
-                         int(meta["numpy_has_gauss"]), float(meta["numpy_gauss"])))  # fmt: skip
-    torch.set_rng_state(tensors["torch"])
-    cuda = [
-        tensors[k] for k in sorted((k for k in tensors if k.startswith("cuda.")), key=lambda k: int(k[5:]))
-    ]
-    if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
-        torch.cuda.set_rng_state_all(cuda)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -508,64 +384,3 @@ def load_pretrained_weights(module: torch.nn.Module, directory: str | os.PathLik
 def read_manifest(checkpoint: str | os.PathLike) -> dict[str, Any]:
     """The ``pretrained_model/omnisat_checkpoint.json`` manifest of a checkpoint."""
     return read_json(Path(checkpoint) / PRETRAINED_MODEL / MANIFEST)
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Preemption
-
-
-class PreemptionHandler:
-    """Turns SIGTERM / SIGUSR1 (what Slurm sends before a time limit or preemption) into a flag the loop checks
-    at a step boundary: write a checkpoint, exit with :data:`PREEMPTED_EXIT_CODE`.
-
-        with PreemptionHandler() as preempt:
-            for step in ...:
-                train_step(...)
-                if preempt.should_stop(accelerator):   # all ranks agree, so they stop on the same step
-                    save_checkpoint(...); raise SystemExit(PREEMPTED_EXIT_CODE)
-
-    The handler only sets attributes (nothing else is safe inside a signal handler); previous handlers come back
-    on exit. Install it in the main thread.
-    """
-
-    def __init__(self, signals: Iterable[int] = (signal.SIGTERM, signal.SIGUSR1)) -> None:
-        self.signals = tuple(signals)
-        self.received: int | None = None
-        self._previous: dict[int, Any] = {}
-
-    @property
-    def requested(self) -> bool:
-        return self.received is not None
-
-    @property
-    def signal_name(self) -> str | None:
-        return signal.Signals(self.received).name if self.received is not None else None
-
-    def install(self) -> PreemptionHandler:
-        if threading.current_thread() is not threading.main_thread():
-            raise RuntimeError("PreemptionHandler must be installed from the main thread")
-        for sig in self.signals:
-            self._previous[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def uninstall(self) -> None:
-        for sig, previous in self._previous.items():
-            signal.signal(sig, previous)
-        self._previous.clear()
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.received is None:
-            self.received = signum
-
-    def should_stop(self, accelerator: Any = None) -> bool:
-        """True if any rank got a signal (one tiny all-reduce when there are several ranks)."""
-        if accelerator is None or accelerator.num_processes == 1:
-            return self.requested
-        flag = torch.tensor(float(self.requested), device=accelerator.device)
-        return bool(accelerator.reduce(flag, reduction="sum").item() > 0)
-
-    def __enter__(self) -> PreemptionHandler:
-        return self.install()
-
-    def __exit__(self, *exc: object) -> None:
-        self.uninstall()

@@ -34,10 +34,11 @@ from omnisat_train.core.sequence import SampleBuilder, SampleConfig
 from omnisat_train.core.vision import ImageLayout
 from omnisat_train.data.mixing import MixtureLoader, Packing, SourceIndex
 from omnisat_train.training import data as rundata
-from omnisat_train.training.checkpoint import PREEMPTED_EXIT_CODE, PreemptionHandler, TrainingProgress
+from omnisat_train.training.checkpoint import TrainingProgress
 from omnisat_train.training.checkpointer import Checkpointer
 from omnisat_train.training.config import RecipeConfig, config_to_dict, save_config_json
 from omnisat_train.training.evaluate import Evaluator
+from omnisat_train.training.preemption import PREEMPTED_EXIT_CODE, PreemptionHandler
 from omnisat_train.training.run_metrics import TrainingMetrics
 from omnisat_train.training.step import StepResult, train_step
 

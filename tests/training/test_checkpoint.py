@@ -13,7 +13,6 @@ from transformers import Emu3ForCausalLM, Emu3TextConfig
 
 from omnisat_train.training import checkpoint as ckpt
 from omnisat_train.training.checkpoint import (
-    PreemptionHandler,
     TrainingProgress,
     find_latest_checkpoint,
     list_checkpoints,
@@ -22,6 +21,7 @@ from omnisat_train.training.checkpoint import (
     save_checkpoint,
 )
 from omnisat_train.training.config import TrainConfig
+from omnisat_train.training.preemption import PREEMPTED_EXIT_CODE, PreemptionHandler
 
 
 @pytest.fixture
@@ -218,7 +218,7 @@ def test_sigterm_sets_the_flag_and_handlers_are_restored():
     with PreemptionHandler(signals=(signal.SIGUSR1,)) as preempt:
         os.kill(os.getpid(), signal.SIGUSR1)
         assert preempt.signal_name == "SIGUSR1"
-    assert ckpt.PREEMPTED_EXIT_CODE == 75
+    assert PREEMPTED_EXIT_CODE == 75
 
 
 CORRUPTIONS = {

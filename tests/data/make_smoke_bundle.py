@@ -1,4 +1,5 @@
-"""Rebuild the bundled smoke episodes in this folder from the dev datasets (``--src``: the ../shared/data folder).
+"""Rebuild the smoke episodes bundled in ``omnisat_train/smoke/data/`` from the dev datasets (``--src``: the folder
+holding full copies of the public datasets, see each tests/data README).
 
 Run once by a maintainer; nothing at training or test time reads ``--src``. The outputs keep the dev datasets'
 npz layout (per-step arrays concatenated along axis 0 + ``episode_ends``), so the npz episode reader reads them.
@@ -11,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
+HERE = Path(__file__).resolve().parents[2] / "omnisat_train" / "smoke" / "data"
 #: The MediaPipe recording is one continuous 20.7 s take; cut into 3 s segments so the human set has several
 #: episodes (for rank/worker sharding and the mixture), each still several 1 s chunks long.
 HUMAN_SEGMENT_STEPS = 90
