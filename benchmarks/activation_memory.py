@@ -13,21 +13,24 @@ Then extrapolated to 32 layers × 8192 tokens (one packed row). Runs on CPU in a
 numbers do not depend on the device (flash attention on GPU keeps q, k, v, out and the log-sum-exp, as sdpa here).
 
     python -m benchmarks.activation_memory [--out benchmarks/results]
-
-(``-m`` from the repo root: run as a file, ``benchmarks/tokenizers.py`` would shadow the ``tokenizers`` package.)
 """
 
 from __future__ import annotations
 
+import sys
+
+if not __package__:
+    sys.exit("run this benchmark as `python -m benchmarks.activation_memory` from the repository root")
+
 import argparse
-import json
-import platform
 import time
 from pathlib import Path
 
 import torch
 from transformers import Emu3ForCausalLM, Emu3TextConfig
 from transformers.loss.loss_utils import ForCausalLMLoss
+
+from benchmarks.common import RESULTS, RunInfo, write_results
 
 HIDDEN, FFN, HEADS, KV_HEADS, LAYERS, VOCAB, ROW = 4096, 14336, 32, 8, 32, 184_622, 8192
 
@@ -93,8 +96,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
+    info = RunInfo.start()
     t0 = time.time()
     norm, _ = per_token(final_norm_bytes, 256, 512)
     rows = []
@@ -123,11 +127,9 @@ def main() -> None:
         "head_loss_bytes_per_token_over_vocab": head / VOCAB,
         "head_loss_row_8192_gb": head * ROW / 1e9,
         "torch": torch.__version__,
-        "machine": platform.processor() or platform.machine(),
         "seconds": round(time.time() - t0, 1),
+        **info.metadata(),
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "activation_memory.json").write_text(json.dumps(result, indent=2) + "\n")
     lines = [
         "Activation memory kept for backward, measured with saved-tensor hooks (`python -m benchmarks.activation_memory`),",
         f"Emu3 8.5B widths, bf16, extrapolated to {LAYERS} layers × {ROW} tokens (one packed row, micro-batch 1).",
@@ -148,7 +150,7 @@ def main() -> None:
         "logits (another fp32 + bf16 copy). Checkpointing recomputes a layer in backward (one layer's activations, "
         "not counted above).",
     ]
-    (args.out / "activation_memory.md").write_text("\n".join(lines) + "\n")
+    write_results(args.out, "activation_memory", result, "\n".join(lines))
     print("\n".join(lines))
 
 

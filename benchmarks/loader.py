@@ -12,24 +12,28 @@ The loader reads the smoke shards built from the bundled real data (Bridge frame
 hand keypoints), mixes them 4:1, builds samples, packs them into 8192-token rows (best-fit decreasing) and collates
 them the way a flash-attention (varlen) GPU run takes them. The process and its workers are pinned to 2 cores.
 
-    python benchmarks/loader.py [--seconds 20] [--workers 0 2] [--out benchmarks/results]
+    python -m benchmarks.loader [--seconds 20] [--workers 0 2] [--out benchmarks/results]
 """
 
 from __future__ import annotations
 
+import sys
+
+if not __package__:
+    sys.exit("run this benchmark as `python -m benchmarks.loader` from the repository root")
+
 import argparse
-import json
 import os
-import platform
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-from omnisat_train.mixing import MixtureLoader, Packing, load_mixture
-from omnisat_train.packing import PackingCollator
-from omnisat_train.smoke import build_smoke_shards, smoke_sample_builder
+from benchmarks.common import RESULTS, RunInfo, write_results
+from omnisat_train.core.packing import PackingCollator
+from omnisat_train.data.mixing import MixtureLoader, Packing, load_mixture
+from omnisat_train.smoke.build import build_smoke_shards, smoke_sample_builder
 from omnisat_train.training.flops import peak_flops_per_device
 
 MODEL_PARAMS = 8.5e9
@@ -74,6 +78,7 @@ def measure(
 def run(out: Path, *, seconds: float = 20.0, workers: tuple[int, ...] = (0, 2), warmup: int = 10,
         rows_per_batch: int = 1, data: Path | None = None) -> dict:  # fmt: skip
     """Measure every worker count, write ``loader.json`` and ``loader.md`` into ``out``; returns the report."""
+    info = RunInfo.start()
     before, threads = os.sched_getaffinity(0), torch.get_num_threads()
     cores = sorted(before)[:2]
     os.sched_setaffinity(0, cores)  # workers inherit it: the whole loader gets 2 cores
@@ -94,7 +99,7 @@ def run(out: Path, *, seconds: float = 20.0, workers: tuple[int, ...] = (0, 2), 
         "benchmark": "loader",
         "context": CONTEXT,
         "cores": len(cores),
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__},
+        **info.metadata(),
         "arithmetic": {
             "model_params": MODEL_PARAMS,
             "flops_per_token": 6 * MODEL_PARAMS,
@@ -107,8 +112,6 @@ def run(out: Path, *, seconds: float = 20.0, workers: tuple[int, ...] = (0, 2), 
         "margin_over_target": best["tokens_per_s"] / target,
         "meets_target": best["tokens_per_s"] >= target,
     }
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "loader.json").write_text(json.dumps(report, indent=1) + "\n")
     lines = [
         f"Loader on {len(cores)} CPU cores, {CONTEXT}-token rows, packing + flash-style collation "
         f"(smoke shards, mixture cpu_smoke). Target: 10 × {max(consumed.values()):,.0f} = {target:,.0f} tokens/s "
@@ -121,7 +124,7 @@ def run(out: Path, *, seconds: float = 20.0, workers: tuple[int, ...] = (0, 2), 
         lines.append(f"| {r['workers']} | {r['samples_per_s']:,.0f} | {r['tokens_per_s']:,.0f} | "
                      f"{r['tokens_per_s'] / target:.1f} | {r['packing_efficiency']:.3f} | "
                      f"{r['realized_ratios'].get('robot', 0):.3f} |")  # fmt: skip
-    (out / "loader.md").write_text("\n".join(lines) + "\n")
+    write_results(out, "loader", report, "\n".join(lines))
     print("\n".join(lines))
     return report
 
@@ -132,13 +135,15 @@ def main() -> None:
     p.add_argument(
         "--workers", type=int, nargs="+", default=[0, 2], help="DataLoader worker counts to measure"
     )
+    p.add_argument("--warmup", type=int, default=10, help="batches drawn before the clock starts")
     p.add_argument("--rows-per-batch", type=int, default=1)
     p.add_argument(
         "--data", type=Path, default=None, help="reuse a smoke build dir (default: build in a temp dir)"
     )
-    p.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    p.add_argument("--out", type=Path, default=RESULTS)
     a = p.parse_args()
-    run(a.out, seconds=a.seconds, workers=tuple(a.workers), rows_per_batch=a.rows_per_batch, data=a.data)
+    run(a.out, seconds=a.seconds, workers=tuple(a.workers), warmup=a.warmup, rows_per_batch=a.rows_per_batch,
+        data=a.data)  # fmt: skip
 
 
 if __name__ == "__main__":

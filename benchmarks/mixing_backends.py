@@ -1,30 +1,34 @@
 """Which streaming backend mixes embodiments: webdataset RandomMix, ``datasets.interleave_datasets``, or an index.
 
 All three read the same pretokenized smoke shards (built from the bundled real data) and hand out decoded
-:class:`~omnisat_train.records.TokenizedEpisode` records 4:1 robot:human. Measured: decoded samples/s in one
+:class:`~omnisat_train.core.records.TokenizedEpisode` records 4:1 robot:human. Measured: decoded samples/s in one
 process, the realized robot share, and whether a stream restored from a state saved after k samples continues
 with the same samples (in one process; across DataLoader workers none of the library states apply without
 torchdata's StatefulDataLoader, which is not a dependency here).
 
-    python benchmarks/mixing_backends.py [--draws 3000] [--episodes-per-shard 64] [--out benchmarks/results]
+    python -m benchmarks.mixing_backends [--draws 3000] [--episodes-per-shard 64] [--out benchmarks/results]
 """
 
 from __future__ import annotations
 
+import sys
+
+if not __package__:
+    sys.exit("run this benchmark as `python -m benchmarks.mixing_backends` from the repository root")
+
 import argparse
 import itertools
-import json
 import os
-import platform
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from omnisat_train.mixing import MixtureStream, load_mixture
-from omnisat_train.shards import decode_episode
-from omnisat_train.smoke import build_smoke_shards
+from benchmarks.common import RESULTS, RunInfo, write_results
+from omnisat_train.data.mixing import MixtureStream, load_mixture
+from omnisat_train.data.shards import decode_episode
+from omnisat_train.smoke.build import build_smoke_shards
 
 WEIGHTS = (4, 1)
 
@@ -122,36 +126,31 @@ def main() -> None:
         default=64,
         help="shard size of the smoke build (tiny shards penalize the shard-streaming backends)",
     )
-    p.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args()
+    info = RunInfo.start()
     with tempfile.TemporaryDirectory() as tmp:
         os.environ.setdefault("HF_HOME", str(Path(tmp) / "hf"))
         root = build_smoke_shards(Path(tmp) / "smoke", episodes_per_shard=args.episodes_per_shard).shards
         results = {
             "webdataset.RandomMix": bench_webdataset(root, args.draws),
             "datasets.interleave_datasets": bench_datasets(root, args.draws),
-            "omnisat_train.mixing (indexed tars)": bench_index(root, args.draws),
+            "omnisat_train.data.mixing (indexed tars)": bench_index(root, args.draws),
         }
     report = {
         "benchmark": "mixing_backends",
         "draws": args.draws,
         "episodes_per_shard": args.episodes_per_shard,
-        "machine": {
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-            "processor": platform.processor(),
-        },
+        **info.metadata(),
         "results": results,
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "mixing_backends.json").write_text(json.dumps(report, indent=1) + "\n")
     lines = ["| backend | decoded samples/s (1 process) | robot share (target 0.800) | exact resume |",
              "| --- | ---: | ---: | --- |"]  # fmt: skip
     for name, r in results.items():
         lines.append(f"| {name} | {r['samples_per_s']:.0f} | {r['robot_share']:.3f} | "
                      f"{'yes' if r['exact_resume'] else 'no'} ({r['resume_note']}) |")  # fmt: skip
     table = "\n".join(lines)
-    (args.out / "mixing_backends.md").write_text(table + "\n")
+    write_results(args.out, "mixing_backends", report, table)
     print(table)
 
 

@@ -8,24 +8,29 @@ costs ``h·(w+1) + len("h*w") + 4`` tokens) plus a 20-60 token prefix and a 10-6
   1065 tokens), two 256² views (2130), 448² (56×56, 3201).
 * ``windows_1to3``: 1-3 keyframes per sample (``SampleConfig.max_frames`` = 3) of one resolution per episode.
 
-For each: plain best-fit-decreasing, the subset-sum packer, ``auto`` (fewer rows of the two), each with and
-without the streaming second chance for rows under ``min_fill`` = 0.99 (:class:`SequencePacker`).
+For each: plain best-fit-decreasing, the subset-sum packer and ``auto`` (fewer rows of the two), through
+:class:`SequencePacker` one round of ``--buffer`` samples at a time, as the mixing loader packs its rounds.
 
-    python benchmarks/packing.py [--samples 8192] [--buffer 1024] [--out benchmarks/results]
+    python -m benchmarks.packing [--samples 8192] [--buffer 1024] [--out benchmarks/results]
 """
 
 from __future__ import annotations
 
+import sys
+
+if not __package__:
+    sys.exit("run this benchmark as `python -m benchmarks.packing` from the repository root")
+
 import argparse
-import json
 import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
-from omnisat_train.packing import SequencePacker
-from omnisat_train.vision import ImageLayout
+from benchmarks.common import RESULTS, RunInfo, write_results
+from omnisat_train.core.packing import SequencePacker
+from omnisat_train.core.vision import ImageLayout
 
 SEQ_LEN = 8192
 LAYOUT = ImageLayout.emu3()
@@ -71,17 +76,17 @@ SCENARIOS = {
 }
 
 
-def run(lengths: list[int], strategy: str, min_fill: float, buffer: int) -> dict:
-    packer = SequencePacker(SEQ_LEN, buffer_size=buffer, min_fill=min_fill, strategy=strategy, length=int)
+def run(lengths: list[int], strategy: str, buffer: int) -> dict:
+    packer = SequencePacker(SEQ_LEN, strategy=strategy, length=int)
     t0 = time.perf_counter()
-    rows = list(packer(lengths))
+    rows = [row for i in range(0, len(lengths), buffer) for row in packer.pack(lengths[i : i + buffer])]
     dt = time.perf_counter() - t0
     assert sum(map(len, rows)) == len(lengths) and all(sum(r) <= SEQ_LEN for r in rows)
     # Lower bound on rows: all tokens, and one row for every sample longer than half a row.
     bound = max(-(-sum(lengths) // SEQ_LEN), sum(n > SEQ_LEN // 2 for n in lengths))
     return {
-        "efficiency": packer.stats.efficiency,
-        "rows": packer.stats.rows,
+        "efficiency": sum(lengths) / (len(rows) * SEQ_LEN),
+        "rows": len(rows),
         "rows_lower_bound": bound,
         "ms_per_1k_samples": 1000 * dt / len(lengths) * 1000,
     }
@@ -92,30 +97,19 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=8192)
     p.add_argument("--buffer", type=int, default=1024)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args()
 
+    info = RunInfo.start()
     results = []
     for name, make in SCENARIOS.items():
         lengths = make(args.samples, np.random.default_rng(args.seed))
         mean = float(np.mean(lengths))
         for strategy in ("bfd", "subset_sum", "auto"):
-            for min_fill in (0.0, 0.99):
-                r = run(lengths, strategy, min_fill, args.buffer)
-                results.append(
-                    {
-                        "scenario": name,
-                        "mean_sample_tokens": mean,
-                        "strategy": strategy,
-                        "min_fill": min_fill,
-                        **r,
-                    }
-                )
-                print(
-                    f"{name:18s} {strategy:10s} min_fill={min_fill:<4} eff={r['efficiency']:.4f} rows={r['rows']}"
-                )
+            r = run(lengths, strategy, args.buffer)
+            results.append({"scenario": name, "mean_sample_tokens": mean, "strategy": strategy, **r})
+            print(f"{name:18s} {strategy:10s} eff={r['efficiency']:.4f} rows={r['rows']}")
 
-    args.out.mkdir(parents=True, exist_ok=True)
     meta = {
         "seq_len": SEQ_LEN,
         "samples": args.samples,
@@ -124,18 +118,17 @@ def main() -> None:
         "python": platform.python_version(),
         "machine": platform.machine(),
     }
-    (args.out / "packing.json").write_text(json.dumps({"meta": meta, "results": results}, indent=2) + "\n")
     lines = [
         f"Packing efficiency at {SEQ_LEN} tokens, {args.samples} samples per scenario, buffer {args.buffer} "
-        "(`python benchmarks/packing.py`). Efficiency = non-pad tokens / row capacity; the lower bound counts "
+        "(`python -m benchmarks.packing`). Efficiency = non-pad tokens / row capacity; the lower bound counts "
         "rows needed for the tokens and for samples longer than half a row.",
         "",
-        "| scenario | mean tokens/sample | strategy | second chance (min_fill) | efficiency | rows | rows lower bound | ms / 1k samples |",
-        "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |",
+        "| scenario | mean tokens/sample | strategy | efficiency | rows | rows lower bound | ms / 1k samples |",
+        "| --- | ---: | --- | ---: | ---: | ---: | ---: |",
     ]
     for r in results:
         lines.append(
-            f"| {r['scenario']} | {r['mean_sample_tokens']:.0f} | {r['strategy']} | {r['min_fill']} | "
+            f"| {r['scenario']} | {r['mean_sample_tokens']:.0f} | {r['strategy']} | "
             f"{100 * r['efficiency']:.2f}% | {r['rows']} | {r['rows_lower_bound']} | {r['ms_per_1k_samples']:.0f} |"
         )
     lines += [
@@ -146,7 +139,9 @@ def main() -> None:
         "a row holding a 3.3k sample (a third of them) reaches at most ≈7.84k (4 × 1.14k + 3.3k, 96%). "
         "Shorter samples (lower resolution) or cutting samples across rows would be the way up there.",
     ]
-    (args.out / "packing.md").write_text("\n".join(lines) + "\n")
+    write_results(
+        args.out, "packing", {"meta": meta, "results": results, **info.metadata()}, "\n".join(lines)
+    )
 
 
 if __name__ == "__main__":

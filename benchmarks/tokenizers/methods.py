@@ -1,0 +1,267 @@
+"""The methods and how each is fit: the baseline and OmniSAT grids, the synthetic FAST check, the sweeps' runs."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+
+from benchmarks.tokenizers.measure import measure
+from omnisat_train.tokenizer.baselines import (
+    BEASTConfig,
+    BEASTTokenizer,
+    BinningTokenizer,
+    FASTConfig,
+    FASTTokenizer,
+)
+from omnisat_train.tokenizer.baselines.synthetic import synthetic_split
+from omnisat_train.tokenizer.layout import ActionLayout
+
+#: The reference FAST processor (scale 10, vocab 2048) on :func:`synthetic_split`'s set (400/100 episodes of 300
+#: steps, chunks of 30 at stride 5), as published: mean tokens per chunk and MAE in the set's normalized units.
+REFERENCE_FAST = {"tokens_mean": 19.5, "mae_norm": 1.03e-2}
+
+
+def baseline_grid(quick: bool, T: int) -> list[tuple[str, type, Any]]:
+    # Scales 2 and 3 reach the coarse errors (3e-2 and above) where spline+VQ tokenizers compete.
+    fast_scales = [5, 10, 20] if quick else [2, 3, 5, 10, 20, 50, 100]
+    vocabs = [2048] if quick else [1024, 2048]
+    grid: list[tuple[str, type, Any]] = []
+    for s in fast_scales:
+        for v in vocabs:
+            grid.append((f"FAST s{s} v{v}", FASTTokenizer, FASTConfig(scale=s, vocab_size=v)))
+    grid.append(
+        (
+            "FAST-refsplit s10 v2048",
+            FASTTokenizer,
+            FASTConfig(scale=10, vocab_size=2048, word_split="reference"),
+        )
+    )
+    if not quick:
+        for s in (2, 3, 5, 10, 20):
+            grid.append(
+                (
+                    f"FAST-dofmajor s{s} v2048",
+                    FASTTokenizer,
+                    FASTConfig(scale=s, vocab_size=2048, order="dof"),
+                )
+            )
+    for n in [5, 10] if quick else [5, 8, 10]:
+        if n <= T:
+            grid.append((f"BEAST N{n}", BEASTTokenizer, BEASTConfig(num_basis=n)))
+    grid.append(("Binning 256", BinningTokenizer, None))
+    return grid
+
+
+def omnisat_grid(quick: bool, steps: int, T: int) -> list[tuple[str, Any]]:
+    """OmniSAT configurations per dataset: the N x L grid (paper Table 5) plus one-factor variations around N8 L4."""
+    from omnisat_train.tokenizer.config import GroupConfig, OmniSATConfig, preset
+
+    fast = _omnisat_fit_settings(steps)
+    if quick:
+        return [("OmniSAT default", OmniSATConfig(**fast)), ("OmniSAT paper", preset("paper", **fast))]
+
+    def cfg(n: int = 8, lv: int = 4, pos: int = 256, grip: GroupConfig | None = None, **kw) -> Any:
+        groups = {
+            "position": GroupConfig(pos, 3),
+            "rotation": GroupConfig(pos, 3),
+            "gripper": grip or GroupConfig(64, 0),
+        }
+        return OmniSATConfig(num_ctrl=n, num_levels=lv, groups=groups, **{**fast, "residual_tol": None, **kw})
+
+    def grip_t(n: int, lv: int, **kw) -> Any:  # gripper: one degree-0 segment per step (N = T), one level
+        return cfg(n, lv, grip=GroupConfig(64, 0, num_ctrl=T, num_levels=1), **kw)
+
+    # First the configurations the defaults are picked from (a run cut short still has them), then the sweeps.
+    grid = [("OmniSAT paper", preset("paper", **fast)), ("OmniSAT default", OmniSATConfig(**fast))]
+    grid += [
+        (f"OmniSAT N{n} L{lv} grip-N{T} grip-L1", grip_t(n, lv))
+        for n, lv in ((8, 4), (12, 4), (12, 8), (12, 2))
+    ]
+    # Variable rate (residual_tol): stop coding a DoF once its control-point residual is within tol.
+    grid += [(f"OmniSAT N{n} L8 grip-N{T} grip-L1 tol{t:g}", grip_t(n, 8, residual_tol=t))
+             for n in (12, 16) for t in (0.01, 0.02, 0.04)]  # fmt: skip
+    grid += [(f"OmniSAT N{n} L{lv}", cfg(n, lv)) for n in (4, 6, 8, 10, 12) for lv in (1, 2, 4, 8)]
+    grid += [(f"OmniSAT N{n} L4 grip-N{T} grip-L1 mlp", grip_t(n, 4, encoder="mlp")) for n in (8, 12)]
+    grid += [("OmniSAT N8 L4 mlp", cfg(encoder="mlp"))]
+    # Codebook size per level (paper Table 6); 1024 needs a larger BPE vocab for its 2112-symbol alphabet.
+    grid += [
+        (f"OmniSAT N8 L4 K{k}", cfg(pos=k, bpe_vocab_size=2048 if k < 1024 else 4096))
+        for k in (64, 128, 512, 1024)
+    ]
+    grid += [(f"OmniSAT N8 L{lv} level_major", cfg(lv=lv, order="level_major")) for lv in (4, 8)]
+    grid += [("OmniSAT N8 L2 group_level", cfg(lv=2, symbol_map="group_level")),
+             ("OmniSAT N8 L4 group_level v4096", cfg(symbol_map="group_level", bpe_vocab_size=4096)),
+             ("OmniSAT N8 L4 v4096", cfg(bpe_vocab_size=4096))]  # fmt: skip
+    # 512 is below the 576-symbol alphabet of 256/256/64 codes: halve the codebooks to fit it.
+    grid += [("OmniSAT N8 L4 bpe-off", cfg(bpe_vocab_size=None)), ("OmniSAT N8 L4 v1024", cfg(bpe_vocab_size=1024)),
+             ("OmniSAT N8 L4 K128 v512", cfg(pos=128, bpe_vocab_size=512))]  # fmt: skip
+    grid += [(f"OmniSAT N8 L4 grip-N{T // 2}", cfg(grip=GroupConfig(64, 0, num_ctrl=T // 2)))]
+    # Training length: 5x the steps (convergence check).
+    grid += [("OmniSAT N8 L4 5x steps", cfg(steps=5 * steps))]
+    # The old protocol: fit on the stride-10 train chunks only (10x fewer windows), the control for "more data".
+    grid += [("OmniSAT N8 L4 stride10-fit", cfg())]
+    return grid
+
+
+def _omnisat_fit_settings(steps: int) -> dict[str, Any]:
+    """Fit settings of every benchmark OmniSAT run (moderate batch: 2 shared cores); the fit report is skipped."""
+    return {
+        "steps": steps,
+        "batch_size": 2048,
+        "kmeans_init_chunks": 4096,
+        "kmeans_iters": 10,
+        "val_fraction": 0.0,
+        "bpe_train_chunks": 20_000,
+    }
+
+
+def fit_omnisat(data: dict, cfg: Any, *, stride10: bool = False) -> tuple[Any, float]:
+    """Fit on the train split's *episodes* (windows drawn at every start, stride 1) or, as the old protocol, on its
+    stride-10 chunks only (``stride10``)."""
+    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
+
+    episodes = list(data["train_chunks"]) if stride10 else [e.actions for e in data["train"]]
+    t0 = time.perf_counter()
+    tok = OmniSATTokenizer.fit(episodes, data["layout"], cfg, embodiment=data["name"], progress=False)
+    return tok, time.perf_counter() - t0
+
+
+def fit_pooled(datas: list[dict], cfg: Any) -> tuple[Any, float]:
+    """One tokenizer over every dataset (the unified token space): shared group codebooks, per-dataset stats."""
+    from omnisat_train.tokenizer.omnisat import EmbodimentData, OmniSATTokenizer
+
+    t0 = time.perf_counter()
+    tok = OmniSATTokenizer.fit(
+        [EmbodimentData(d["name"], [e.actions for e in d["train"]], d["layout"]) for d in datas], config=cfg,
+        progress=False,
+    )  # fmt: skip
+    return tok, time.perf_counter() - t0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Synthetic check of the FAST baseline against the reference processor's published numbers
+
+
+def synthetic_fast_check() -> list[dict[str, Any]]:
+    train, test = synthetic_split()
+    lay = ActionLayout.single_arm(7)
+    out = []
+    for label, cfg in [
+        ("FAST-refsplit s10 v2048", FASTConfig(scale=10, vocab_size=2048, word_split="reference")),
+        ("FAST s10 v2048", FASTConfig(scale=10, vocab_size=2048)),
+    ]:
+        t0 = time.perf_counter()
+        tok = FASTTokenizer.fit(train, lay, cfg)
+        fit_s = time.perf_counter() - t0
+        ids = tok.encode(test)
+        lengths = np.array([len(i) for i in ids])
+        mae = float(np.abs(tok.decode(ids, 30) - test).mean())
+        rec = {
+            "dataset": "synthetic",
+            "method": label,
+            "config": asdict(cfg),
+            "horizon": 30,
+            "stride": 5,
+            "split": "400/100 episodes, 22000/5500 chunks",
+            "tokens_mean": float(lengths.mean()),
+            "tokens_p99": float(np.percentile(lengths, 99)),
+            "tokens_max": int(lengths.max()),
+            "values_per_token": float(210 / lengths.mean()),
+            "steps_per_token": float(30 / lengths.mean()),
+            "mae_norm": mae,
+            "mae_orig": mae,
+            "max_err": float(np.abs(tok.decode(ids, 30) - test).max()),
+            "fit_s": fit_s,
+            "reference_tokens_mean": REFERENCE_FAST["tokens_mean"],
+            "reference_mae_norm": REFERENCE_FAST["mae_norm"],
+            "tokens_vs_reference": float(lengths.mean() / REFERENCE_FAST["tokens_mean"] - 1),
+        }
+        out.append(rec)
+        print(f"synthetic {label}: {rec['tokens_mean']:.2f} tokens ({rec['tokens_vs_reference']:+.1%} vs reference 19.5), "
+              f"MAE {mae:.3g} (reference 1.03e-2)", flush=True)  # fmt: skip
+    return out
+
+
+def run_baselines(data: dict, quick: bool, methods: set[str], only: set[str] | None = None) -> list[dict]:
+    out = []
+    for label, cls, cfg in baseline_grid(quick, data["T"]):
+        if label.split()[0].split("-")[0].lower() not in methods or (only is not None and label not in only):
+            continue
+        t0 = time.perf_counter()
+        try:
+            tok = cls.fit(data["train_chunks"], data["layout"], cfg, embodiment=data["name"])
+        except ValueError as e:  # e.g. FAST: alphabet larger than the vocab at this scale
+            print(f"  {label}: not fitted ({e})", flush=True)
+            continue
+        rec = measure(data, label, cfg, tok, time.perf_counter() - t0)
+        out.append(rec)
+        print(f"  {label} T{data['T']}: {rec['tokens_mean']:.1f} tok, {rec['values_per_token']:.2f} v/tok, "
+              f"MAE {rec['mae_norm']:.3g}, clip {rec['clipped_fraction']:.1%}, "
+              f"enc {rec['encode_chunks_per_s']:.0f}/s", flush=True)  # fmt: skip
+    return out
+
+
+def omnisat_record(data: dict, label: str, cfg: Any, tok: Any, fit_s: float) -> dict:
+    rec = measure(data, label, cfg, tok, fit_s, omnisat=True)
+    print(f"  {label} T{data['T']}: {rec['tokens_mean']:.1f} tok, {rec['values_per_token']:.2f} v/tok, "
+          f"MAE {rec['mae_norm']:.3g} (fit {rec['fit_mae_norm']:.3g}, train {rec['train_mae_norm']:.3g}), "
+          f"max {rec['max_err']:.2f}, fit {fit_s:.0f}s, enc {rec['encode_chunks_per_s']:.0f}/s", flush=True)  # fmt: skip
+    return rec
+
+
+def run_omnisat_grid(data: dict, quick: bool, steps: int, only: set[str] | None = None) -> list[dict]:
+    out = []
+    grid = omnisat_grid(quick, steps, data["T"])
+    labels = {label for label, _ in grid}
+    for label, cfg in grid:
+        if only is not None and label not in only:
+            continue
+        without_grip = " ".join(w for w in label.split() if not w.startswith("grip-"))
+        if "gripper" not in data["layout"].groups and without_grip != label and without_grip in labels:
+            continue  # no gripper: the same tokenizer as the grid's entry without the gripper setting
+        try:
+            tok, fit_s = fit_omnisat(data, cfg, stride10=label.endswith("stride10-fit"))
+        except ValueError as e:  # e.g. an alphabet larger than the BPE vocab
+            print(f"  {label}: not fitted ({e})", flush=True)
+            continue
+        out.append(omnisat_record(data, label, cfg, tok, fit_s))
+    return out
+
+
+def throughput_run(data: dict) -> list[dict]:
+    """Encode/decode rates of FAST and OmniSAT back to back in one process (run it alone: ``--sweeps throughput``).
+
+    OmniSAT is fitted briefly (50 steps): the rates depend on the configuration and on the token counts, which
+    the short fit gets close to (the records carry their own tokens and MAE)."""
+    from omnisat_train.tokenizer.config import OmniSATConfig, preset
+
+    out = []
+    for label, cls, cfg in baseline_grid(False, data["T"]):
+        if label in ("FAST s10 v2048", "FAST-dofmajor s10 v2048"):
+            tok = cls.fit(data["train_chunks"], data["layout"], cfg, embodiment=data["name"])
+            out.append(measure(data, f"{label} (throughput run)", cfg, tok, 0.0))
+    fast = _omnisat_fit_settings(50)
+    for label, cfg in [("OmniSAT default", OmniSATConfig(**fast)), ("OmniSAT paper", preset("paper", **fast)),
+                       (f"OmniSAT N8 L4 grip-N{data['T']} grip-L1", OmniSATConfig(num_ctrl=8, num_levels=4, residual_tol=None, **fast))]:  # fmt: skip
+        tok, fit_s = fit_omnisat(data, cfg)
+        out.append(omnisat_record(data, f"{label} (throughput run)", cfg, tok, fit_s))
+    for r in out:
+        print(
+            f"  {r['method']}: encode {r['encode_chunks_per_s']:.0f}/s, decode {r['decode_chunks_per_s']:.0f}/s"
+        )
+    return out
+
+
+def fit_speed(data: dict) -> dict:
+    """Fit the default configuration on 1M sampled chunks (batch 8192) and measure it like every other record."""
+    from omnisat_train.tokenizer.config import OmniSATConfig
+
+    cfg = OmniSATConfig(steps=math.ceil(1_000_000 / 8192), batch_size=8192)
+    tok, fit_s = fit_omnisat(data, cfg)  # the full fit: k-means init, EMA steps, BPE, the fit report
+    rec = omnisat_record(data, "OmniSAT default fit-1M", cfg, tok, fit_s)
+    rec["fit_chunks"] = cfg.steps * cfg.batch_size
+    return rec

@@ -1,0 +1,195 @@
+"""The outputs: a table per dataset, the matched-error fronts, the Pareto plots, and the files they go to."""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from benchmarks.common import RunInfo, pyplot, save_figure, write_results
+from benchmarks.tokenizers.data import DATASETS, THROUGHPUT_BATCH
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.3g}" if abs(v) < 1e4 else f"{v:.3e}"
+    return str(v)
+
+
+def markdown(
+    records: list[dict], splits: dict[str, str], args: argparse.Namespace, meta: dict[str, Any]
+) -> str:
+    code, modified = meta["code"], len(meta["code"]["modified"])
+    lines = [
+        "# Tokenizer benchmark",
+        "",
+        f"`python -m benchmarks.tokenizers{' --quick' if args.quick else ''}`, CPU, {meta['machine']['cpus']} cores, "
+        f"torch threads {__import__('torch').get_num_threads()}; written {meta['timestamp']} from commit "
+        f"{code['commit'][:12] or 'unknown'}"
+        + (f" (+{modified} modified files)" if modified else "")
+        + ". MAE in normalized units (train 1st/99th percentile "
+        "-> +-1, not clipped) over coded dims; `clip%` = test chunks outside a baseline's fitted range (clipped and "
+        "reported; `MAE unclipped` leaves them out). Values/token = T*D/E[L] (the paper's R), steps/token = T/E[L]. "
+        f"Throughput at batch {THROUGHPUT_BATCH}, BPE included. Methods run: `{args.methods}`"
+        + (
+            f" (OmniSAT fitting steps: {args.omnisat_steps or (10 if args.quick else 200)})."
+            if "omnisat" in args.methods
+            else "."
+        ),
+        "",
+    ]
+    for ds in dict.fromkeys(r["dataset"] for r in records):
+        rows = [r for r in records if r["dataset"] == ds]
+        lines += [f"## {ds}", "", splits.get(ds, rows[0].get("split", "")), ""]
+        if ds == "synthetic":
+            lines += ["| method | tokens mean (p99/max) | vs reference 19.5 | values/tok | MAE norm (reference 1.03e-2) | max err |",
+                      "|---|---|---|---|---|---|"]  # fmt: skip
+            lines += [f"| {r['method']} | {r['tokens_mean']:.2f} ({r['tokens_p99']:.0f}/{r['tokens_max']}) | "
+                      f"{r['tokens_vs_reference']:+.1%} | {r['values_per_token']:.2f} | {r['mae_norm']:.3g} | {r['max_err']:.3g} |"
+                      for r in rows]  # fmt: skip
+            lines.append("")
+            continue
+        if ds in DATASETS:
+            lines += [
+                "Matched error (Pareto front of each family at the dataset's T, interpolated log-log):",
+                "",
+            ]
+            lines += matched_table(records, ds)
+        groups = list(rows[0]["group_mae_orig"])
+        lines.append(
+            "| method | T | tokens mean (p99/max) | values/tok | steps/tok | MAE norm | MAE unclipped | clip% | max err | "
+            + " | ".join(f"MAE {g} (orig)" for g in groups)
+            + " | fit MAE | train MAE | vocab | enc/s | dec/s |"
+        )
+        lines.append("|" + "---|" * (14 + len(groups)))
+        for r in sorted(rows, key=lambda r: (r["method"].split()[0], r["horizon"], -r["values_per_token"])):
+            lines.append(
+                f"| {r['method']} | {r['horizon']} | {r['tokens_mean']:.1f} ({r['tokens_p99']:.0f}/{r['tokens_max']}) | "
+                f"{r['values_per_token']:.2f} | {r['steps_per_token']:.2f} | {r['mae_norm']:.3g} | "
+                f"{_fmt(r['mae_norm_unclipped'])} | {100 * r['clipped_fraction']:.1f} | {r['max_err']:.3g} | "
+                + " | ".join(_fmt(r["group_mae_orig"][g]) for g in groups)
+                + f" | {_fmt(r.get('fit_mae_norm'))} | {_fmt(r.get('train_mae_norm'))} | {r['vocab_size']} | "
+                f"{r['encode_chunks_per_s']:.0f} | {r['decode_chunks_per_s']:.0f} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+#: MAE targets (normalized units) of the matched-error table.
+MAE_TARGETS = (3e-2, 2e-2, 1e-2, 5e-3)
+
+
+def family(method: str) -> str:
+    """Method family for the fronts: FAST (reference order), FAST-dofmajor, BEAST, Binning, OmniSAT, OmniSAT-pooled,
+    OmniSAT-paper (the paper preset, always reported on its own)."""
+    head = method.split()[0]
+    if head == "FAST-refsplit":
+        return "FAST"
+    if method.endswith("paper"):
+        return head + "-paper" if head == "OmniSAT" else head
+    return head
+
+
+def _on_front(r: dict) -> bool:
+    """Records that belong in the fronts and plots (not the short fits of the throughput run)."""
+    return "(throughput run)" not in r["method"]
+
+
+def front(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Pareto front of (values/token, MAE): keep a point if no other has both more values/token and lower MAE."""
+    pts = sorted(points, key=lambda p: (p[1], -p[0]))  # by MAE ascending
+    out: list[tuple[float, float]] = []
+    for vpt, mae in pts:
+        if not out or vpt > out[-1][0]:
+            out.append((vpt, mae))
+    return out
+
+
+def at_mae(points: list[tuple[float, float]], target: float) -> str:
+    """Values/token the family's front reaches at ``target`` MAE (log-log interpolation, no extrapolation):
+    '-' if it never gets that low, '>=x' if even its coarsest point is below the target."""
+    f = front(points)
+    if not f or f[0][1] > target:
+        return "-"
+    if f[-1][1] <= target:
+        return f">={f[-1][0]:.1f}"
+    for (v0, m0), (v1, m1) in itertools.pairwise(f):
+        if m0 <= target <= m1:
+            w = 0.0 if m1 == m0 else math.log(target / m0) / math.log(m1 / m0)
+            return f"{math.exp(math.log(v0) + w * math.log(v1 / v0)):.1f}"
+    return "-"
+
+
+def matched_table(records: list[dict], ds: str) -> list[str]:
+    rows = [r for r in records if r["dataset"] == ds and r["horizon"] == DATASETS[ds]["T"] and _on_front(r)]
+    fams = list(dict.fromkeys(family(r["method"]) for r in rows))
+    lines = ["| family: values/token at test MAE = | " + " | ".join(f"{t:g}" for t in MAE_TARGETS)
+             + " | lowest MAE (its values/token) |", "|---|" + "---|" * (len(MAE_TARGETS) + 1)]  # fmt: skip
+    for fam in fams:
+        pts = [(r["values_per_token"], r["mae_norm"]) for r in rows if family(r["method"]) == fam]
+        best = min(pts, key=lambda p: p[1])
+        lines.append(
+            f"| {fam} | "
+            + " | ".join(at_mae(pts, t) for t in MAE_TARGETS)
+            + f" | {best[1]:.3g} ({best[0]:.2f}) |"
+        )
+    return [*lines, ""]
+
+
+def pareto_plot(records: list[dict], ds: str, path: Path) -> None:
+    plt = pyplot()
+    rows = [r for r in records if r["dataset"] == ds and r["horizon"] == DATASETS[ds]["T"] and _on_front(r)]
+    fig, ax = plt.subplots(figsize=(9, 6))
+    colors = {"FAST": "tab:blue", "FAST-refsplit": "tab:cyan", "FAST-dofmajor": "tab:purple", "BEAST": "tab:orange",
+              "Binning": "tab:gray", "OmniSAT": "tab:green"}  # fmt: skip
+    for fam in colors:
+        pts = [r for r in rows if r["method"].split()[0] == fam]
+        if not pts:
+            continue
+        ax.scatter(
+            [r["values_per_token"] for r in pts], [r["mae_norm"] for r in pts], c=colors[fam], label=fam, s=25
+        )
+        for r in pts:
+            ax.annotate(r["method"].split(" ", 1)[-1], (r["values_per_token"], r["mae_norm"]), fontsize=6,
+                        xytext=(3, 2), textcoords="offset points")  # fmt: skip
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("values per token (T*D / E[tokens]), higher is better")
+    ax.set_ylabel("test MAE, normalized units (lower is better)")
+    ax.set_title(f"{ds}: {rows[0]['split'] if rows else ''}", fontsize=8)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=120)
+
+
+def merge_records(paths: list[Path]) -> list[dict]:
+    merged: dict[tuple, dict] = {}
+    for path in paths:
+        if path.exists():
+            text = path.read_text()
+            rows = (
+                [json.loads(x) for x in text.splitlines() if x]
+                if path.suffix == ".jsonl"
+                else json.loads(text)
+            )
+            for r in rows:
+                merged[(r["dataset"], r["method"], r.get("horizon"))] = r
+    return list(merged.values())
+
+
+def write_outputs(records: list[dict], args: argparse.Namespace, tag: str, info: RunInfo) -> None:
+    """``tokenizers<tag>.json`` (the list of records), ``.md`` (the tables) and a Pareto plot per dataset."""
+    splits = {
+        r["dataset"]: r["split"]
+        for r in records
+        if r.get("horizon") == DATASETS.get(r["dataset"], {}).get("T")
+    }
+    write_results(args.out, f"tokenizers{tag}", records, markdown(records, splits, args, info.metadata()))
+    for ds in splits:
+        pareto_plot(records, ds, args.out / f"tokenizers{tag}_{ds}.png")
