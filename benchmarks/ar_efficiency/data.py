@@ -114,7 +114,10 @@ def tokenizer_stats(tok: Any, data: BenchData) -> dict[str, Any]:
         chunks = data.chunks(emb, data.train_episodes(emb))
         lengths = np.array([len(i) for i in tok.encode(chunks, embodiment=emb)], dtype=np.float64)
         held = data.chunks(emb, data.held_episodes(emb))
-        rec = tok.decode(tok.encode(held, embodiment=emb), spec.chunk_steps, embodiment=emb, strict=False)
+        # Held-back chunks may lie outside the fitted range (clipped, as a deployed policy's targets would be).
+        rec = tok.decode(
+            tok.encode(held, embodiment=emb, clip=True), spec.chunk_steps, embodiment=emb, strict=False
+        )
         median = np.median(np.concatenate([ep.actions for ep in data.train_episodes(emb)]), axis=0)
         out[emb] = {
             "chunk_steps": spec.chunk_steps,

@@ -46,12 +46,9 @@ def measure(
     test, T = data["test_chunks"], data["T"]
     name = data["name"]
     emb = name if omnisat else None
-    if omnisat:
-        ids = tok.encode(test, embodiment=emb)
-        clipped = np.zeros(len(test), dtype=bool)
-    else:
-        rep = tok.encode_report(test)
-        ids, clipped = rep.ids, rep.clipped
+    # Held-out chunks may lie outside the fitted range: clipped and counted, the same for every method.
+    rep = tok.encode_report(test, embodiment=emb)
+    ids, clipped = rep.ids, rep.clipped
     decoded = tok.decode(ids, T, embodiment=emb)
     lengths = np.array([len(i) for i in ids])
     dc = len(data["layout"].coded_dims)
