@@ -1,13 +1,30 @@
-"""Atomic writes: build a file or directory in a temp path beside its target, then rename it into place."""
+"""Atomic writes: build a file or directory in a temp path beside its target, then rename it into place.
+
+Every artifact the package writes goes through here: a reader (or a process killed at any moment) sees the old
+content or the new, never a prefix. Temp paths are ``.<name>.<random>`` (directories) and ``.<name>.<random>.tmp``
+(files) in the target's folder -- the same file system, so the rename is atomic -- and are created with the
+process's default permissions (``tempfile.mkstemp`` would make them, and so the artifact, private to the user).
+"""
 
 from __future__ import annotations
 
+import glob
+import json
 import os
+import secrets
 import shutil
-import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, BinaryIO
+
+#: Name suffix of the temp files of :func:`atomic_file`.
+TEMP_SUFFIX = ".tmp"
+
+
+def _temp_beside(path: Path, suffix: str = "") -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path.with_name(f".{path.name}.{secrets.token_hex(6)}{suffix}")
 
 
 @contextmanager
@@ -18,8 +35,8 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
     dir is removed and ``path`` is untouched.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    tmp = _temp_beside(path)
+    tmp.mkdir()
     try:
         yield tmp
         if path.exists():
@@ -35,24 +52,47 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to a temp file beside ``path``, fsync it, and rename it over ``path``: readers (and a crash
-    at any moment) see the old content or the new, never a prefix."""
+@contextmanager
+def atomic_file(path: str | os.PathLike) -> Iterator[BinaryIO]:
+    """Yield a binary file open on a temp file beside ``path``; on success it is fsynced and renamed over ``path``.
+
+    On any error the temp file is removed and ``path`` is untouched. For content written in pieces (a tar stream);
+    content already in memory goes through :func:`atomic_write_bytes`.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = _temp_beside(path, TEMP_SUFFIX)
+    f = open(tmp, "xb")  # noqa: SIM115 (closed below, before the rename)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
+        with f:
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
-    return path
+
+
+def stale_temp_files(path: str | os.PathLike) -> list[Path]:
+    """The temp files :func:`atomic_file` left beside ``path`` in processes killed while writing it (SIGKILL skips
+    the cleanup). Delete them only where no other process can be writing ``path`` now."""
+    path = Path(path)
+    return sorted(path.parent.glob(f".{glob.escape(path.name)}.*{TEMP_SUFFIX}"))
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (:func:`atomic_file`)."""
+    with atomic_file(path) as f:
+        f.write(data)
+    return Path(path)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     """:func:`atomic_write_bytes` of UTF-8 text."""
     return atomic_write_bytes(path, text.encode())
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int = 1, sort_keys: bool = True) -> Path:
+    """:func:`atomic_write_text` of ``obj`` as JSON plus a newline (keys sorted by default: the same object gives
+    the same bytes)."""
+    return atomic_write_text(path, json.dumps(obj, indent=indent, sort_keys=sort_keys) + "\n")

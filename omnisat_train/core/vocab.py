@@ -19,7 +19,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from omnisat_train.atomic import atomic_write_json
 from omnisat_train.tokenizer.base import ActionTokenizer
 
 ACTION_VOCAB_FILE = "action_vocab.json"
@@ -192,20 +192,9 @@ class ActionVocab:
 
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
         """Write ``action_vocab.json`` into ``directory`` (created if needed), atomically (temp file + rename)."""
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        path = directory / ACTION_VOCAB_FILE
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{ACTION_VOCAB_FILE}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(self.to_dict(), f, indent=2)
-                f.write("\n")
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-            raise
-        return path
+        return atomic_write_json(
+            Path(directory) / ACTION_VOCAB_FILE, self.to_dict(), indent=2, sort_keys=False
+        )
 
     @classmethod
     def from_pretrained(

@@ -211,6 +211,15 @@ class SourceIndex:
 # --------------------------------------------------------------------------------------------- the stream
 
 
+def _require_fit(
+    state: dict[str, Any], mine: dict[str, Any], keys: Sequence[str], what: str, hint: str = ""
+) -> None:
+    """Refuse a saved state whose ``keys`` differ from this object's own state: resuming it would not be exact."""
+    for key in keys:
+        if state.get(key) != mine[key]:
+            raise ValueError(f"{what}: {key} was {state.get(key)!r}, is {mine[key]!r}{hint}")
+
+
 class Drawn(NamedTuple):
     """One draw of a stream: the episode and where it came from."""
 
@@ -309,13 +318,11 @@ class MixtureStream:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        mine = self.state_dict()
-        for key in ("version", "mixture", "seed", "consumer", "num_consumers", "source_sizes"):
-            if state.get(key) != mine[key]:
-                raise ValueError(
-                    f"mixture state does not fit this stream: {key} was {state.get(key)!r}, is {mine[key]!r} "
-                    "(same mixture, seed, shards, ranks and workers are needed for an exact resume)"
-                )
+        _require_fit(
+            state, self.state_dict(), ("version", "mixture", "seed", "consumer", "num_consumers", "source_sizes"),
+            "mixture state does not fit this stream",
+            " (same mixture, seed, shards, ranks and workers are needed for an exact resume)",
+        )  # fmt: skip
         if sum(state["taken"]) != state["draws"]:
             raise ValueError("mixture state is inconsistent: per-source counts do not add up to the draws")
         self.draws, self.taken = int(state["draws"]), [int(t) for t in state["taken"]]
@@ -559,12 +566,10 @@ class MixtureLoader:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        for key, mine in (("version", STATE_VERSION), ("mixture", self.mixture.name), ("rank", self.rank),
-                          ("world_size", self.world_size), ("roles", self.roles), ("seed", self.seed)):  # fmt: skip
-            if state.get(key) != mine:
-                raise ValueError(
-                    f"loader state does not fit this loader: {key} was {state.get(key)!r}, is {mine!r}"
-                )
+        _require_fit(
+            state, self.state_dict(), ("version", "mixture", "rank", "world_size", "roles", "seed"),
+            "loader state does not fit this loader",
+        )  # fmt: skip
         self.batches_seen = int(state["batches_seen"])
         self.consumer_states = {int(k): v for k, v in state["consumers"].items()}
         self.samples, self.tokens = dict(state["samples"]), dict(state["tokens"])

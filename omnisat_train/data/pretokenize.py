@@ -41,13 +41,13 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from omnisat_train.atomic import atomic_write_json, stale_temp_files
 from omnisat_train.core.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode
 from omnisat_train.data.embodiment import EmbodimentSpec
 from omnisat_train.data.shards import (
     CHECKSUM,
     SHARD_FORMAT,
     ShardFormatError,
-    atomic_write_json,
     episode_token_counts,
     read_journal,
     write_shard,
@@ -427,8 +427,9 @@ def _write_shard(
             skipped.append({"episode_id": ep.episode_id, "reason": reason})
             log.warning("skipping episode %s of %s: %s", ep.episode_id, spec.name, reason)
     # A killed earlier run may have left this shard's temp files; only this process owns shard s now.
-    for stale in root.glob(f".{shard_name(s)}.*.tmp-*"):
-        stale.unlink(missing_ok=True)
+    for target in (f"{shard_name(s)}.tar", f"{shard_name(s)}.json"):
+        for stale in stale_temp_files(root / target):
+            stale.unlink(missing_ok=True)
     records = tokenize_episodes(good, spec, tok, vq_batch_size=vq_batch_size, store_actions=store_actions)
     index_of = {e.episode_id: s * episodes_per_shard + i for i, e in enumerate(part)}
     entries = []

@@ -53,6 +53,10 @@ from typing import Any
 import numpy as np
 import webdataset as wds
 
+from omnisat_train.atomic import atomic_file
+
+# Re-exported: smoke/build.py and smoke/prepare.py still import it from here.
+from omnisat_train.atomic import atomic_write_json as atomic_write_json
 from omnisat_train.core.records import FrameTokens, TokenizedEpisode
 
 log = logging.getLogger(__name__)
@@ -291,44 +295,22 @@ def episode_token_counts(ep: TokenizedEpisode) -> dict[str, int]:
 # --------------------------------------------------------------------------------------------- one shard
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same folder and a rename (never a partial file)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_json(path: str | Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
-
-
 def write_shard(path: str | Path, samples: Iterable[tuple[str, TokenizedEpisode]]) -> list[dict[str, Any]]:
     """Write ``(key, episode)`` pairs to one tar shard, atomically; returns its index, one entry per sample in
     write order: ``{"key", "checksums": {member: CRC-32 as 8 hex digits}}`` (what the shard journal stores)."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     index = []
-    try:
-        with open(tmp, "wb") as f:
-            # mtime=0: byte-identical shards for identical content; encoder=False: members are already bytes.
-            with wds.TarWriter(f, encoder=False, mtime=0) as writer:
-                for key, ep in samples:
-                    sample = encode_episode(ep, key)
-                    writer.write(sample)
-                    sums = {ext: f"{member_checksum(b):08x}" for ext, b in sample.items() if ext != "__key__"}
-                    index.append({"key": key, "checksums": sums})
-            f.flush()
-            os.fsync(f.fileno())
+    with atomic_file(path) as f:
+        # mtime=0: byte-identical shards for identical content; encoder=False: members are already bytes.
+        with wds.TarWriter(f, encoder=False, mtime=0) as writer:
+            for key, ep in samples:
+                sample = encode_episode(ep, key)
+                writer.write(sample)
+                sums = {ext: f"{member_checksum(b):08x}" for ext, b in sample.items() if ext != "__key__"}
+                index.append({"key": key, "checksums": sums})
         keys = [e["key"] for e in index]
         if len(set(keys)) != len(keys):
             raise ValueError(f"{path}: duplicate sample keys")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return index
 
 

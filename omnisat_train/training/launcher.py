@@ -29,6 +29,8 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
+from omnisat_train.atomic import atomic_write_text
+
 #: The trainer writes the exit status it means into this file when the variable is set.
 EXIT_FILE_ENV = "OMNISAT_TRAIN_EXIT_FILE"
 FORWARDED = (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT)
@@ -38,9 +40,7 @@ def report_exit_status(code: int) -> None:
     """Called by the recipe as it returns: record ``code`` for :func:`launch` (a no-op when not under it)."""
     path = os.environ.get(EXIT_FILE_ENV)
     if path and int(os.environ.get("RANK", "0")) == 0:
-        tmp = Path(f"{path}.tmp-{os.getpid()}")
-        tmp.write_text(f"{int(code)}\n")
-        os.replace(tmp, path)
+        atomic_write_text(path, f"{int(code)}\n")
 
 
 def launch(accelerate_args: Sequence[str]) -> int:

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from omnisat_train.atomic import atomic_write_text
+
 log = logging.getLogger("omnisat_train.metrics")
 
 #: Allowed first components of a metric name (one wandb panel section each).
@@ -341,9 +343,7 @@ class MetricsLogger:
 
     def _truncate_after(self, step: int) -> None:
         kept = [r for r in read_metrics_jsonl(self.jsonl_path) if r["step"] <= step]
-        tmp = self.jsonl_path.with_name(f".{self.jsonl_path.name}.tmp")
-        tmp.write_text("".join(json.dumps(r, allow_nan=False) + "\n" for r in kept))
-        os.replace(tmp, self.jsonl_path)
+        atomic_write_text(self.jsonl_path, "".join(json.dumps(r, allow_nan=False) + "\n" for r in kept))
 
 
 def _scalar(key: str, value: Any) -> float | int:

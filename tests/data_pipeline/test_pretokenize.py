@@ -88,7 +88,7 @@ def test_resume_after_a_crash_is_exact(clean_run, smoke_specs, smoke_episodes, s
                                progress=False)  # fmt: skip
     root = tmp_path / "robot"
     assert sorted(p.name for p in root.glob("shard-*.json")) == [f"shard-00000{i}.json" for i in range(4)]
-    (root / ".shard-000004.tar.tmp-99999").write_bytes(b"half a tar")  # what SIGKILL mid-write leaves
+    (root / ".shard-000004.tar.0123456789ab.tmp").write_bytes(b"half a tar")  # what SIGKILL mid-write leaves
     with pytest.raises(ShardFormatError, match="not finished yet"):
         finalize_shard_set(spec, smoke_tokenizers, tmp_path, num_episodes=25, episodes_per_shard=3)
 
