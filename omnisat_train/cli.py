@@ -1,7 +1,8 @@
 """``omnisat-train tokenizer fit|encode|decode|inspect|demo`` over ``.npz`` episode files.
 
 The ``.npz`` layout is the one of the bundled data: per-step arrays of all episodes concatenated along axis 0,
-plus ``episode_ends`` (exclusive end index of each episode).
+plus ``episode_ends`` (exclusive end index of each episode). ``fit`` and ``demo`` fit OmniSAT; ``encode``,
+``decode`` and ``inspect`` read a saved action tokenizer of any kind (OmniSAT or a baseline).
 """
 
 from __future__ import annotations
@@ -14,10 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
+from omnisat_train.atomic import atomic_write_json
 from omnisat_train.smoke import DATA_DIR
 from omnisat_train.tokenizer.config import PRESETS, preset
 from omnisat_train.tokenizer.layout import ActionLayout
 from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
+from omnisat_train.tokenizer.registry import load_action_tokenizer, saved_kind
 
 DEMO_NPZ = DATA_DIR / "robosuite_panda" / "panda_osc_pose.npz"
 
@@ -91,7 +94,7 @@ def _print_report(tok: OmniSATTokenizer) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="omnisat-train")
     sub = p.add_subparsers(dest="area", required=True)
-    tk = sub.add_parser("tokenizer", help="fit / use an OmniSAT action tokenizer").add_subparsers(
+    tk = sub.add_parser("tokenizer", help="fit / use an action tokenizer").add_subparsers(
         dest="cmd", required=True
     )
 
@@ -156,15 +159,14 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(f"saved to {args.out}")
     elif args.cmd == "encode":
-        tok = OmniSATTokenizer.from_pretrained(args.tokenizer)
+        tok = load_action_tokenizer(args.tokenizer)
         chunks = chunk_episodes(load_npz_episodes(args.npz, args.key), args.chunk_len, args.stride)
         ids = tok.encode(chunks, args.embodiment)
-        Path(args.out).write_text(
-            json.dumps({"content_hash": tok.content_hash, "horizon": args.chunk_len, "ids": ids})
-        )
+        atomic_write_json(Path(args.out), {"content_hash": tok.content_hash, "horizon": args.chunk_len, "ids": ids},
+                          indent=None)  # fmt: skip
         print(f"{len(ids)} chunks, {np.mean([len(r) for r in ids]):.1f} tokens/chunk -> {args.out}")
     elif args.cmd == "decode":
-        tok = OmniSATTokenizer.from_pretrained(args.tokenizer)
+        tok = load_action_tokenizer(args.tokenizer)
         doc = json.loads(Path(args.ids).read_text())
         if doc.get("content_hash") not in (None, tok.content_hash):
             raise SystemExit(
@@ -178,8 +180,17 @@ def main(argv: list[str] | None = None) -> int:
             np.savez(args.out, actions=res)
         print(f"-> {args.out}")
     elif args.cmd == "inspect":
-        info = OmniSATTokenizer.from_pretrained(args.tokenizer).inspect()
-        info["fit_report"] = {k: v for k, v in info["fit_report"].items() if k != "loss_history"}
+        tok = load_action_tokenizer(args.tokenizer)
+        if isinstance(tok, OmniSATTokenizer):
+            info = tok.inspect()
+            info["fit_report"] = {k: v for k, v in info["fit_report"].items() if k != "loss_history"}
+        else:  # a baseline: what identifies it (its fitted state is in its files)
+            info = {
+                "kind": saved_kind(args.tokenizer),
+                "content_hash": tok.content_hash,
+                "vocab_size": tok.vocab_size,
+                "embodiments": tok.embodiments,
+            }
         json.dump(info, sys.stdout, indent=1)
         print()
     return 0

@@ -54,9 +54,6 @@ import numpy as np
 import webdataset as wds
 
 from omnisat_train.atomic import atomic_file
-
-# Re-exported: smoke/build.py and smoke/prepare.py still import it from here.
-from omnisat_train.atomic import atomic_write_json as atomic_write_json
 from omnisat_train.core.records import FrameTokens, TokenizedEpisode
 
 log = logging.getLogger(__name__)

@@ -28,10 +28,9 @@ from typing import Any
 
 import torch
 
-from omnisat_train.atomic import atomic_directory
+from omnisat_train.atomic import atomic_directory, atomic_write_json
 from omnisat_train.data.embodiment import EmbodimentSpec, load_embodiment_specs
 from omnisat_train.data.pretokenize import Tokenizers, pretokenize, read_spec_episodes
-from omnisat_train.data.shards import atomic_write_json
 from omnisat_train.smoke import DATA_DIR
 
 #: The bundled raw episodes (package data; see smoke/data/README.md for sources and licenses).

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from omnisat_train.data.shards import atomic_write_json
+from omnisat_train.atomic import atomic_write_json
 from omnisat_train.smoke.build import SMOKE_SPECS, SmokeArtifacts, build_smoke_shards
 from omnisat_train.training.config import RecipeConfig
 

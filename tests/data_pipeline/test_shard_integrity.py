@@ -147,7 +147,7 @@ def test_training_takes_the_codebook_from_the_shards(smoke, shards):
     assert ShardSet.open(shards / "robot").vq_codebook_size == 64
     assert ShardSet.open(shards / "human").vq_codebook_size is None  # no camera views
     pretokenized = dict(
-        shard_dir=shards, mixture="cpu_smoke", build_smoke_data=False,
+        shard_dir=shards, mixture="cpu_smoke",
         action_tokenizer_path=smoke.action_tokenizer, text_tokenizer_path=smoke.text_tokenizer,
     )  # fmt: skip
     d = prepare_data(**pretokenized)
