@@ -26,10 +26,10 @@ _EXPORTS = {
     "EmbodimentData": "omnisat_train.tokenizer.omnisat",
     "PacketGrammar": "omnisat_train.tokenizer.grammar",
     # baselines
-    "FASTTokenizer": "omnisat_train.baselines",
-    "BEASTTokenizer": "omnisat_train.baselines",
-    "BinningTokenizer": "omnisat_train.baselines",
-    "PerEmbodimentTokenizer": "omnisat_train.baselines",
+    "FASTTokenizer": "omnisat_train.tokenizer.baselines",
+    "BEASTTokenizer": "omnisat_train.tokenizer.baselines",
+    "BinningTokenizer": "omnisat_train.tokenizer.baselines",
+    "PerEmbodimentTokenizer": "omnisat_train.tokenizer.baselines",
     # episodes
     "Episode": "omnisat_train.episodes",
     # plugin core
@@ -51,9 +51,9 @@ _EXPORTS = {
     "TokenizedEpisode": "omnisat_train.core.records",
     "load_mixture": "omnisat_train.data.mixing",
     "MixtureLoader": "omnisat_train.data.mixing",
-    "FASTConfig": "omnisat_train.baselines",
-    "BEASTConfig": "omnisat_train.baselines",
-    "BinningConfig": "omnisat_train.baselines",
+    "FASTConfig": "omnisat_train.tokenizer.baselines",
+    "BEASTConfig": "omnisat_train.tokenizer.baselines",
+    "BinningConfig": "omnisat_train.tokenizer.baselines",
     "load_dev_dataset": "omnisat_train.episodes",
     "read_npz": "omnisat_train.episodes",
     "read_robomimic_hdf5": "omnisat_train.episodes",

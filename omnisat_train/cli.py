@@ -17,6 +17,7 @@ import numpy as np
 
 from omnisat_train.atomic import atomic_write_json
 from omnisat_train.smoke import DATA_DIR
+from omnisat_train.tokenizer.baselines.multi import PerEmbodimentTokenizer
 from omnisat_train.tokenizer.config import PRESETS, preset
 from omnisat_train.tokenizer.layout import ActionLayout
 from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
@@ -191,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
                 "vocab_size": tok.vocab_size,
                 "embodiments": tok.embodiments,
             }
+            if isinstance(tok, PerEmbodimentTokenizer):
+                info["member_kind"] = tok.member_kind
         json.dump(info, sys.stdout, indent=1)
         print()
     return 0

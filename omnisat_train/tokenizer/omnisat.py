@@ -17,7 +17,6 @@ import hashlib
 import json
 import os
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +41,7 @@ from .base import (
 from .bpe import CodeBPE
 from .bspline import BSpline
 from .config import OmniSATConfig
+from .fit import EmbodimentData, fit_tokenizer
 from .grammar import PacketGrammar
 from .layout import ActionLayout
 from .normalize import NormStats
@@ -49,15 +49,6 @@ from .rvq import ResidualVQ
 
 FORMAT_VERSION = 1
 _FILES = ("tokenizer_config.json", "norm_stats.json", "codebooks.safetensors", "bpe.json")
-
-
-@dataclass
-class EmbodimentData:
-    """One named dataset for fitting: episodes ``[T_i, D]`` (list or iterable) in original units + its layout."""
-
-    name: str
-    episodes: Iterable[np.ndarray]
-    layout: ActionLayout
 
 
 class ResidualMLP(nn.Module):
@@ -511,7 +502,7 @@ class OmniSATTokenizer:
             "fit_report": self.fit_report,
         }
 
-    # -- fitting (implementation in train.py) ---------------------------------------------------------------
+    # -- fitting (implementation in fit.py) -----------------------------------------------------------------
     @classmethod
     def fit(
         cls,
@@ -525,15 +516,13 @@ class OmniSATTokenizer:
 
         Several datasets learn shared group codebooks (one token space), each with its own normalization.
         """
-        from .train import fit_tokenizer
-
         if layout is not None:
             datasets = [EmbodimentData(embodiment, episodes, layout)]
         else:
             datasets = list(episodes)
             if not datasets or not all(isinstance(d, EmbodimentData) for d in datasets):
                 raise ValueError("fit: pass episodes with a layout, or a non-empty list of EmbodimentData")
-        return fit_tokenizer(datasets, config or OmniSATConfig(), progress=progress)
+        return fit_tokenizer(datasets, config or OmniSATConfig(), cls, progress=progress)
 
     # -- persistence ----------------------------------------------------------------------------------------
     def _tensors(self) -> dict[str, torch.Tensor]:

@@ -29,37 +29,9 @@ import numpy as np
 from omnisat_train.core.records import TokenizedEpisode
 from omnisat_train.data.mixing import Mixture, SourceIndex, load_mixture, vq_codebook_size
 from omnisat_train.data.shards import ShardFormatError, ShardSet, read_journal
+from omnisat_train.tokenizer.registry import load_action_tokenizer
 
 log = logging.getLogger(__name__)
-
-
-# --------------------------------------------------------------------------------------------- action tokenizers
-
-
-def load_action_tokenizer(path: str | Path) -> Any:
-    """A saved action tokenizer of any kind: OmniSAT, or a baseline (FAST, BEAST, binning, or one of them per
-    embodiment) by its ``kind``."""
-    from omnisat_train.baselines import (
-        BEASTTokenizer,
-        BinningTokenizer,
-        FASTTokenizer,
-        PerEmbodimentTokenizer,
-    )
-    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
-
-    path = Path(path)
-    config = path / "tokenizer_config.json"
-    if not config.is_file():
-        raise FileNotFoundError(f"{path}: no tokenizer_config.json (not a saved action tokenizer)")
-    kind = json.loads(config.read_text()).get("kind")
-    baselines = {
-        cls.kind: cls for cls in (FASTTokenizer, BEASTTokenizer, BinningTokenizer, PerEmbodimentTokenizer)
-    }
-    if kind is None:
-        return OmniSATTokenizer.from_pretrained(path)
-    if kind not in baselines:
-        raise ValueError(f"{path}: unknown action tokenizer kind {kind!r} (omnisat, {', '.join(baselines)})")
-    return baselines[kind].from_pretrained(path)
 
 
 # --------------------------------------------------------------------------------------------- the shards

@@ -86,9 +86,9 @@ def test_save_load_round_trip(tmp_path, text_tokenizer, action_tokenizer):
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no temp leftovers
 
     loaded_model = Emu3ForCausalLM.from_pretrained(tmp_path)
-    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
+    from omnisat_train.tokenizer.registry import load_action_tokenizer
 
-    loaded_tok = OmniSATTokenizer.from_pretrained(tmp_path / "action_tokenizer")
+    loaded_tok = load_action_tokenizer(tmp_path / "action_tokenizer")
     loaded = ActionVocab.from_pretrained(tmp_path, action_tokenizer=loaded_tok, model=loaded_model)
     assert loaded == vocab
     assert (

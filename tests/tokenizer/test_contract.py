@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from omnisat_train.baselines import BEASTTokenizer, BinningTokenizer, FASTTokenizer
 from omnisat_train.tokenizer.base import TokenizerInputError
+from omnisat_train.tokenizer.baselines import BEASTTokenizer, BinningTokenizer, FASTTokenizer
 from omnisat_train.tokenizer.layout import ActionLayout
 
 KINDS = ("omnisat", "fast", "beast", "binning")

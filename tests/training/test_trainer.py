@@ -104,7 +104,7 @@ def test_checkpoint_tree_loads_for_inference(straight):
 
     from omnisat_train.core.generation import predict_actions
     from omnisat_train.core.vocab import ActionVocab
-    from omnisat_train.training.data import load_action_tokenizer
+    from omnisat_train.tokenizer.registry import load_action_tokenizer
 
     ckpt = straight.checkpoint
     assert ckpt.name == f"{STEPS:06d}" and find_latest_checkpoint(ckpt.parents[1]) == ckpt

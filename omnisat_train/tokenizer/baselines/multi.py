@@ -25,15 +25,22 @@ from pathlib import Path
 import numpy as np
 
 from omnisat_train.atomic import atomic_directory
-from omnisat_train.baselines.common import BaselineTokenizer
 from omnisat_train.tokenizer.artifacts import TokenizerFileError, malformed, read_json, require_keys
 from omnisat_train.tokenizer.base import ChunkInput, DecodeResult, TokenizerInputError, as_id_batch, id_lists
+from omnisat_train.tokenizer.baselines.beast import BEASTTokenizer
+from omnisat_train.tokenizer.baselines.binning import BinningTokenizer
+from omnisat_train.tokenizer.baselines.common import BaselineTokenizer
+from omnisat_train.tokenizer.baselines.fast import FASTTokenizer
 from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
 from omnisat_train.tokenizer.normalize import NormStats
 
 CONFIG_FILE = "tokenizer_config.json"
 KIND = "per_embodiment"
+#: The baselines a member can be, by their ``kind``.
+MEMBER_CLASSES: dict[str, type[BaselineTokenizer]] = {
+    c.kind: c for c in (FASTTokenizer, BEASTTokenizer, BinningTokenizer)
+}
 
 
 class PerEmbodimentTokenizer:
@@ -147,8 +154,6 @@ class PerEmbodimentTokenizer:
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike) -> PerEmbodimentTokenizer:
-        from omnisat_train.baselines import BEASTTokenizer, BinningTokenizer, FASTTokenizer
-
         path = Path(path)
         cfg_path = path / CONFIG_FILE
         if not cfg_path.is_file():
@@ -157,10 +162,9 @@ class PerEmbodimentTokenizer:
         if cfg.get("kind") != KIND:
             raise ValueError(f"{cfg_path}: a {cfg.get('kind')!r} tokenizer, not {KIND!r}")
         require_keys(cfg_path, cfg, ("member_kind", "embodiments", "shared_ids"))
-        classes = {c.kind: c for c in (FASTTokenizer, BEASTTokenizer, BinningTokenizer)}
-        if cfg["member_kind"] not in classes:
+        if cfg["member_kind"] not in MEMBER_CLASSES:
             raise TokenizerFileError(f"{cfg_path}: unknown member kind {cfg['member_kind']!r}")
-        member_cls = classes[cfg["member_kind"]]
+        member_cls = MEMBER_CLASSES[cfg["member_kind"]]
         with malformed(cfg_path, f"{KIND} tokenizer config"):
             names = [str(n) for n in cfg["embodiments"]]
         members = {n: member_cls.from_pretrained(path / n) for n in names}  # their errors name their files

@@ -6,19 +6,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from omnisat_train.baselines import (
+from omnisat_train.episodes import chunk_episodes, load_dev_dataset
+from omnisat_train.tokenizer.artifacts import TokenizerFileError
+from omnisat_train.tokenizer.base import ActionTokenizer, DecodeResult, TokenizerInputError
+from omnisat_train.tokenizer.baselines import (
     BEASTConfig,
     BEASTTokenizer,
     BinningTokenizer,
     FASTConfig,
     FASTTokenizer,
 )
-from omnisat_train.episodes import chunk_episodes, load_dev_dataset
-from omnisat_train.tokenizer.artifacts import TokenizerFileError
-from omnisat_train.tokenizer.base import ActionTokenizer, DecodeResult, TokenizerInputError
 from omnisat_train.tokenizer.layout import ActionLayout
 
-DATA = Path(__file__).resolve().parents[1] / "data"
+DATA = Path(__file__).resolve().parents[2] / "data"
 KINDS = {
     "fast": (FASTTokenizer, FASTConfig()),
     "beast": (BEASTTokenizer, BEASTConfig()),
@@ -198,7 +198,7 @@ def _reference_recipe_lengths(train: np.ndarray, test: np.ndarray, scale: float,
     DCT -> round(coef*scale) -> row-major -> chr(int - min_token) -> ByteLevel BPE (min_frequency 2)."""
     from tokenizers import ByteLevelBPETokenizer, trainers
 
-    from omnisat_train.baselines.fast import dct_matrix
+    from omnisat_train.tokenizer.baselines.fast import dct_matrix
 
     def ints(x):
         return (
@@ -223,7 +223,7 @@ def _reference_recipe_lengths(train: np.ndarray, test: np.ndarray, scale: float,
 def test_fast_matches_the_reference_on_the_synthetic_set():
     """On the notes' synthetic set (a 100-episode version: fast), the reference-compatible word split gives the
     reference recipe's token count within 5%, plain BPE never needs more, and the MAE is the reference's 1.03e-2."""
-    from omnisat_train.baselines.synthetic import synthetic_split
+    from omnisat_train.tokenizer.baselines.synthetic import synthetic_split
 
     train, test = synthetic_split(num_episodes=100)
     lay = ActionLayout.single_arm(7)

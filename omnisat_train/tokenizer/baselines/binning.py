@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from omnisat_train.baselines.common import BaselineTokenizer, fixed_length_bins
 from omnisat_train.tokenizer.base import range_violations
+from omnisat_train.tokenizer.baselines.common import BaselineTokenizer, fixed_length_bins
 from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
 

@@ -2,6 +2,10 @@
 
 Episodes are stored once, normalized, in one contiguous float32 buffer per dataset (DROID: ~20M steps x 7 DoF
 = 0.56 GB); chunks are gathered from it by index arithmetic at each step, never materialized as a chunk tensor.
+
+The entry point is :meth:`OmniSATTokenizer.fit <omnisat_train.tokenizer.omnisat.OmniSATTokenizer.fit>` (or
+:func:`omnisat_train.tokenizer.registry.fit_action_tokenizer`). This module never imports ``omnisat.py``, which
+imports it: the tokenizer class to build is passed in, and the fitting below only calls its methods.
 """
 
 from __future__ import annotations
@@ -9,8 +13,9 @@ from __future__ import annotations
 import math
 import time
 from collections import defaultdict
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -18,11 +23,23 @@ from tqdm.auto import tqdm
 
 from .bpe import CodeBPE
 from .config import OmniSATConfig
-from .normalize import RunningStats
-from .omnisat import EmbodimentData, OmniSATTokenizer
+from .layout import ActionLayout
+from .normalize import NormStats, RunningStats
 
 #: Chunks used per embodiment for the train/val numbers of the fit report.
 REPORT_CHUNKS = 20_000
+
+Tok = TypeVar("Tok")
+"""The tokenizer being fitted (an ``OmniSATTokenizer``)."""
+
+
+@dataclass
+class EmbodimentData:
+    """One named dataset for fitting: episodes ``[T_i, D]`` (list or iterable) in original units + its layout."""
+
+    name: str
+    episodes: Iterable[np.ndarray]
+    layout: ActionLayout
 
 
 class ChunkSampler:
@@ -95,9 +112,7 @@ def _split(n: int, frac: float, rng: np.random.Generator) -> tuple[np.ndarray, n
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
-def _group_items(
-    tok: OmniSATTokenizer, batch: dict[str, torch.Tensor]
-) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+def _group_items(tok: Any, batch: dict[str, torch.Tensor]) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """Per group: control points ``[M, N]`` and the normalized trajectories ``[M, T]`` they were fitted to."""
     ctrl, traj = defaultdict(list), defaultdict(list)
     for name, x in batch.items():
@@ -109,7 +124,7 @@ def _group_items(
 
 
 def _step_losses(
-    tok: OmniSATTokenizer, batch: dict[str, torch.Tensor], cfg: OmniSATConfig, with_dropped: bool = True
+    tok: Any, batch: dict[str, torch.Tensor], cfg: OmniSATConfig, with_dropped: bool = True
 ) -> dict[str, torch.Tensor]:
     """L_recon + λ1·L_com + λ2·L_drop, averaged over groups; L_recon/L_drop include the trajectory term.
 
@@ -150,8 +165,12 @@ def _draw(
 
 
 def fit_tokenizer(
-    datasets: Sequence[EmbodimentData], cfg: OmniSATConfig, progress: bool = True
-) -> OmniSATTokenizer:
+    datasets: Sequence[EmbodimentData],
+    cfg: OmniSATConfig,
+    build: Callable[[OmniSATConfig, dict[str, ActionLayout], dict[str, NormStats]], Tok],
+    progress: bool = True,
+) -> Tok:
+    """Fit one tokenizer on every dataset jointly; ``build(config, layouts, stats)`` makes the untrained one."""
     names = [d.name for d in datasets]
     if len(set(names)) != len(names):
         raise ValueError(f"fit: embodiment names must be unique, got {names}")
@@ -168,7 +187,7 @@ def fit_tokenizer(
         for i in train_idx:
             rs.update(eps[i])
         stats[name] = rs.finalize()
-    tok = OmniSATTokenizer(cfg, layouts, stats).to(cfg.device)
+    tok = build(cfg, layouts, stats).to(cfg.device)
     if cfg.bpe_vocab_size is not None and cfg.bpe_vocab_size < tok.alphabet_size:
         raise ValueError(
             f"BPE vocab_size={cfg.bpe_vocab_size} is smaller than the base alphabet ({tok.alphabet_size} symbols); "

@@ -5,9 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from omnisat_train.baselines import BEASTTokenizer, BinningTokenizer, FASTTokenizer, PerEmbodimentTokenizer
 from omnisat_train.tokenizer.artifacts import TokenizerFileError
 from omnisat_train.tokenizer.base import TokenizerInputError
+from omnisat_train.tokenizer.baselines import (
+    BEASTTokenizer,
+    BinningTokenizer,
+    FASTTokenizer,
+    PerEmbodimentTokenizer,
+)
 from omnisat_train.tokenizer.layout import ActionLayout
 
 ROBOT = ActionLayout(dim=7, position=(0, 1, 2), rotation=(3, 4, 5), gripper=(6,))
@@ -44,7 +49,7 @@ def test_fast_members_get_disjoint_ranges_and_round_trip(tmp_path):
     back = PerEmbodimentTokenizer.from_pretrained(tmp_path / "tok")
     assert back.content_hash == tok.content_hash and back.encode(chunks, embodiment="hand") == ids
     # The training side reads it by its kind, like every other saved action tokenizer.
-    from omnisat_train.training.data import load_action_tokenizer
+    from omnisat_train.tokenizer.registry import load_action_tokenizer
 
     loaded = load_action_tokenizer(tmp_path / "tok")
     assert isinstance(loaded, PerEmbodimentTokenizer) and loaded.content_hash == tok.content_hash

@@ -20,8 +20,8 @@ from functools import lru_cache
 import numpy as np
 from tokenizers import Tokenizer, models, trainers
 
-from omnisat_train.baselines.common import BaselineTokenizer
 from omnisat_train.tokenizer.base import range_violations
+from omnisat_train.tokenizer.baselines.common import BaselineTokenizer
 from omnisat_train.tokenizer.grammar import PacketGrammar
 from omnisat_train.tokenizer.layout import ActionLayout
 
