@@ -31,6 +31,14 @@ def summary_lines(
     ev = {k: v for k, v in result.eval.items() if k.startswith(("eval/mae", "eval/acc", "eval/invalid"))}
     if ev:
         lines.append(f"{tag} eval (held-back episodes): {_fmt(ev)}")
+        invalid = [v for k, v in ev.items() if k.startswith("eval/invalid_frac")]
+        if invalid and max(invalid) > 0.5:
+            lines.append(
+                f"{tag} reading it: invalid_frac is the share of generated action packets that do not decode "
+                "strictly (the model has not learned the packet format yet: expected after a few hundred steps of "
+                "a tiny model; --eval.structured constrains generation to well-formed packets). mae is in the "
+                "data's units (repaired packets included), acc is teacher-forced next-token accuracy on actions."
+            )
     lines.append(f"{tag} checkpoint: {result.checkpoint}")
     if result.message:
         lines.append(f"{tag} {result.message}")
