@@ -32,7 +32,8 @@ import torch
 
 from benchmarks.common import RESULTS, RunInfo, write_results
 from omnisat_train.core.packing import PackingCollator
-from omnisat_train.data.mixing import MixtureLoader, Packing, load_mixture
+from omnisat_train.data.loader import MixtureLoader, Packing
+from omnisat_train.data.mixing import load_mixture
 from omnisat_train.smoke.build import build_smoke_shards, smoke_sample_builder
 from omnisat_train.training.flops import peak_flops_per_device
 

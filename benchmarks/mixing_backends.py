@@ -27,7 +27,7 @@ import numpy as np
 
 from benchmarks.common import RESULTS, RunInfo, write_results
 from omnisat_train.data.mixing import MixtureStream, load_mixture
-from omnisat_train.data.shards import decode_episode
+from omnisat_train.data.shard_format import decode_episode
 from omnisat_train.smoke.build import build_smoke_shards
 
 WEIGHTS = (4, 1)

@@ -43,7 +43,7 @@ def load_data(smoke_dir: Path, holdout: int) -> BenchData:
     """Build (or reuse) the smoke shards and take the held-back split from them with the loop's function."""
     from omnisat_train.data.embodiment import load_embodiment_specs
     from omnisat_train.data.mixing import SourceIndex, load_mixture
-    from omnisat_train.data.pretokenize import read_spec_episodes
+    from omnisat_train.data.spec_episodes import read_spec_episodes
     from omnisat_train.episodes.episode import Episode
     from omnisat_train.smoke.build import SMOKE_SPECS, build_smoke_shards
     from omnisat_train.training.data import split_holdout

@@ -1,7 +1,9 @@
-"""Offline pretokenization: episodes -> (VQ grids, OmniSAT action ids, instruction ids) -> webdataset shards.
+"""Offline pretokenization: episodes -> (VQ grids, action ids, instruction ids) -> webdataset shards, resumably.
 
 At Emu3 scale the VQ image tokenizer never runs in the training loop; this runs once per dataset, on as many
-processes as there are GPUs (``accelerate launch``), and training streams the shards.
+processes as there are GPUs (``accelerate launch``), and training streams the shards. This module is the run: the
+shard plan, the journal, resuming and finalizing. The episodes come from :mod:`omnisat_train.data.spec_episodes`,
+are encoded by :mod:`omnisat_train.data.tokenization` and written by :mod:`omnisat_train.data.shards`.
 
 How the work is cut, and why that makes it resumable:
 
@@ -16,7 +18,7 @@ How the work is cut, and why that makes it resumable:
   episode ids); resuming with anything different is refused instead of mixing two tokenizations in one set. The
   VQ identity is its weights and code-changing config values, not the folder it was loaded from.
 - Each journal entry is also the shard's index: per sample its key, episode id, token counts and a CRC-32
-  of every member, which the readers verify (see :mod:`omnisat_train.data.shards`).
+  of every member, which the readers verify (see :mod:`omnisat_train.data.shard_format`).
 - Once every shard is done, :func:`finalize_shard_set` writes ``meta.json`` (counts, content hash, spec, shard
   list) and ``report.json`` (every skipped episode with its reason).
 
@@ -27,343 +29,44 @@ skipped and reported by id and reason, never dropped silently.
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import os
-import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
-import numpy as np
 import torch
 from tqdm.auto import tqdm
 
 from omnisat_train.atomic import atomic_write_json, stale_temp_files
-from omnisat_train.core.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode
 from omnisat_train.data.embodiment import EmbodimentSpec
-from omnisat_train.data.shards import (
+from omnisat_train.data.shard_format import (
     CHECKSUM,
     SHARD_FORMAT,
     ShardFormatError,
     episode_token_counts,
     read_journal,
-    write_shard,
+)
+from omnisat_train.data.shards import write_shard
+from omnisat_train.data.spec_episodes import (
+    SkippedEpisode,
+    check_episode,
+    check_stats_agree,
+    dataset_norm_stats,
+    read_spec_episodes,
+)
+from omnisat_train.data.tokenization import (
+    Tokenizers,
+    frames_codebook_size,
+    load_tokenizers,
+    tokenize_episodes,
 )
 from omnisat_train.episodes.episode import Episode
-from omnisat_train.tokenizer.normalize import NormStats, RunningStats
+from omnisat_train.tokenizer.normalize import NormStats
 
 log = logging.getLogger(__name__)
-
-
-# --------------------------------------------------------------------------------------------- interfaces
-
-
-class FrameTokenizer(Protocol):
-    """Camera frames -> VQ grids: :class:`omnisat_train.core.vision.VQImageEncoder` is the implementation."""
-
-    def encode(self, images: np.ndarray) -> Sequence[np.ndarray]:
-        """``[N, H, W, 3]`` uint8 RGB -> ``N`` integer ``[h, w]`` codebook-index grids."""
-        ...
-
-
-def _generic_config_keys() -> set[str]:
-    """Keys every ``PretrainedConfig`` has (path, versions, output flags, labels): they never change the codes, and
-    ``_name_or_path`` differs between ``vqvae``, ``vqvae/`` and a copied folder of the same weights."""
-    from transformers import PretrainedConfig
-
-    return set(PretrainedConfig().to_dict()) | {"transformers_version", "architectures", "_name_or_path"}
-
-
-def vq_semantic_config(config: Any) -> dict[str, Any]:
-    """The VQ config values that decide the codes: the model's own fields, without the generic
-    ``PretrainedConfig`` ones (path, versions, dtype, output flags) or dropout (inactive in eval)."""
-    generic = _generic_config_keys()
-    d = {k: v for k, v in config.to_dict().items() if k not in generic and not k.startswith("_")}
-    return {
-        "model_type": getattr(config, "model_type", ""),
-        **{k: v for k, v in d.items() if "dropout" not in k},
-    }
-
-
-def vq_fingerprint(encoder: Any) -> str:
-    """Identity of a VQ encoder: its weights (names, dtypes, shapes, bytes), the config values that change the
-    codes and the pixel normalization; part of the shard fingerprint. Where the weights were loaded from is not
-    part of it: the same model under any path (or freshly built in memory) fingerprints the same."""
-    h = hashlib.sha256()
-    vqvae = getattr(encoder, "vqvae", None)
-    if vqvae is None:
-        return type(encoder).__name__
-    h.update(type(vqvae).__name__.encode())
-    h.update(json.dumps(vq_semantic_config(vqvae.config), sort_keys=True).encode())
-    for name, t in sorted(vqvae.state_dict().items()):
-        t = t.detach().cpu().contiguous()
-        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
-        h.update(t.view(-1).view(torch.uint8).numpy().tobytes())
-    for attr in ("mean", "std"):
-        if hasattr(encoder, attr):
-            h.update(np.asarray(getattr(encoder, attr), dtype=np.float32).tobytes())
-    return h.hexdigest()[:16]
-
-
-@dataclass
-class SkippedEpisode:
-    """An episode that was not tokenized, and why (goes to ``report.json``)."""
-
-    episode_id: str
-    reason: str
-
-
-# --------------------------------------------------------------------------------------------- reading a spec
-
-
-def _nan_tolerant_npz(
-    path: Path, action_keys: list[str], read: Callable[[Path], list[Episode]]
-) -> list[Episode | SkippedEpisode]:
-    """Read an npz source where some episodes may hold NaN/inf actions.
-
-    :class:`Episode` refuses non-finite actions (rightly), so a reader aborts the whole file on one bad episode.
-    Here the bad episodes are found first, their non-finite values zeroed in a temp copy of the file (same file
-    name, so episode ids are unchanged), the copy is read, and those episodes are swapped for a report entry.
-    """
-    from omnisat_train.episodes.npz import episode_bounds
-
-    with np.load(path, allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
-    rows = len(arrays[action_keys[0]])
-    bad_rows = np.zeros(rows, dtype=bool)
-    for k in action_keys:
-        a = arrays[k]
-        if np.issubdtype(a.dtype, np.floating):
-            bad_rows |= ~np.isfinite(a.reshape(rows, -1)).all(axis=1)
-    if not bad_rows.any():
-        return list(read(path))
-    bounds = episode_bounds(arrays["episode_ends"], rows, path)
-    reasons = {}
-    for i, (s, e) in enumerate(bounds):
-        if bad_rows[s:e].any():
-            step = int(np.argmax(bad_rows[s:e]))
-            reasons[i] = f"non-finite action values (first at step {step})"
-    for k in action_keys:
-        if np.issubdtype(arrays[k].dtype, np.floating):
-            arrays[k] = np.where(np.isfinite(arrays[k]), arrays[k], 0).astype(arrays[k].dtype)
-    with tempfile.TemporaryDirectory() as tmp:
-        copy = Path(tmp) / path.name
-        np.savez(copy, **arrays)
-        episodes = read(copy)
-    out: list[Episode | SkippedEpisode] = []
-    for i, ep in enumerate(episodes):
-        if i in reasons:
-            out.append(SkippedEpisode(ep.episode_id, reasons[i]))
-        else:
-            ep.meta["source"] = str(path)
-            out.append(ep)
-    return out
-
-
-def read_spec_episodes(spec: EmbodimentSpec) -> list[Episode | SkippedEpisode]:
-    """Every episode of ``spec``'s source, in the source's order, through the :mod:`omnisat_train.episodes` readers."""
-    src, opts = spec.source, dict(spec.source.options)
-    common = {"embodiment": spec.name, "layout": spec.layout}
-    views = list(spec.camera_views) or None
-    if src.format == "npz":
-        from omnisat_train.episodes.npz import read_npz
-
-        keys = opts.get("action_keys", "action")
-        keys = [keys] if isinstance(keys, str) else list(keys)
-        kwargs = {"fps": spec.fps, "frame_keys": views, **opts, **common}
-        return _nan_tolerant_npz(Path(src.path), keys, lambda p: read_npz(p, **kwargs))
-    if src.format == "rlds":
-        from omnisat_train.episodes.rlds import read_rlds_tfrecord
-
-        return list(read_rlds_tfrecord(src.path, fps=spec.fps, image_keys=views, **opts, **common))
-    if src.format == "hdf5":
-        from omnisat_train.episodes.hdf5 import read_robomimic_hdf5
-
-        return list(read_robomimic_hdf5(src.path, fps=spec.fps, image_keys=views, **opts, **common))
-    if src.format == "lerobot":
-        from omnisat_train.episodes.lerobot import read_lerobot
-
-        if views:
-            raise ValueError(
-                f"embodiment {spec.name!r}: the LeRobot reader does not decode camera videos; set camera_views: []"
-            )
-        return list(read_lerobot(src.path, **opts, **common))
-    raise ValueError(
-        f"embodiment {spec.name!r}: unknown source format {src.format!r} (npz, rlds, hdf5, lerobot)"
-    )
-
-
-def check_episode(ep: Episode, spec: EmbodimentSpec) -> str | None:
-    """Why ``ep`` cannot become a sample of ``spec`` (None when it can)."""
-    if ep.layout != spec.layout:
-        return f"layout {ep.layout.to_dict()} differs from the spec's {spec.layout.to_dict()}"
-    if not np.isclose(ep.fps, spec.fps):
-        return f"recorded at {ep.fps} Hz, the spec says {spec.fps} Hz"
-    if len(ep) < spec.chunk_steps:
-        return f"too short: {len(ep)} steps, one {spec.chunk_s} s chunk needs {spec.chunk_steps}"
-    if spec.camera_views:
-        if ep.frames is None:
-            return f"missing frames: no camera frames, the spec wants views {list(spec.camera_views)}"
-        if ep.frames.shape[1] != len(spec.camera_views):
-            return (
-                f"missing frames: {ep.frames.shape[1]} camera views, the spec wants {list(spec.camera_views)}"
-            )
-        for t in spec.keyframe_starts(len(ep)):
-            for v, name in enumerate(spec.camera_views):
-                # All-zero frames are padding for a view that was not recorded (Bridge's image_3).
-                if not ep.frames[t, v].any():
-                    return f"missing frames: view {name!r} at step {t} is all-zero padding"
-    return None
-
-
-def dataset_norm_stats(episodes: Sequence[Episode | SkippedEpisode], spec: EmbodimentSpec) -> NormStats:
-    """Streaming per-DoF stats over the good episodes of a dataset (openpi's ``compute_norm_stats``)."""
-    stats = RunningStats(spec.layout.dim)
-    for ep in episodes:
-        if isinstance(ep, Episode):
-            stats.update(ep.actions)
-    return stats.finalize()
-
-
-def check_stats_agree(
-    dataset: NormStats, tokenizer: NormStats, name: str, *, max_abs: float = 2.0, min_half_span: float = 0.05
-) -> None:
-    """Refuse a tokenizer whose normalization does not fit this dataset (other data, or other units).
-
-    The tokenizer's stats come from its own fit (a train split, maybe of a larger dataset), so they never match
-    exactly and a subset may well span less. What is refused: the dataset's 1st-99th percentile range landing
-    beyond ``±max_abs`` in the tokenizer's normalized space (e.g. millimetres fed to a tokenizer fit on metres), or
-    spanning less than ``±min_half_span`` of it on a DoF that does move (metres fed to a millimetre tokenizer).
-    """
-    lo = np.asarray(tokenizer.normalize(dataset.q01.astype(np.float32)))
-    hi = np.asarray(tokenizer.normalize(dataset.q99.astype(np.float32)))
-    moving = (dataset.q99 - dataset.q01) > 1e-6
-    too_far = np.maximum(np.abs(lo), np.abs(hi)) > max_abs
-    too_narrow = moving & ((hi - lo) / 2 < min_half_span)
-    bad = too_far | too_narrow
-    if bad.any():
-        d = int(np.argmax(bad))
-        raise ValueError(
-            f"embodiment {name!r}: the action tokenizer's normalization does not fit this dataset: dim {d} has "
-            f"q01..q99 = {dataset.q01[d]:.4g}..{dataset.q99[d]:.4g}, which the tokenizer maps to "
-            f"{lo[d]:.3f}..{hi[d]:.3f} instead of roughly -1..1 (tokenizer fit on other data, or other units?)"
-        )
-
-
-# --------------------------------------------------------------------------------------------- tokenizing
-
-
-def _frames_codebook_size(frames: Any) -> int:
-    """Number of codes of a VQ adapter (``codebook_size``, or its model's config)."""
-    size = getattr(frames, "codebook_size", None)
-    if size is None and getattr(frames, "vqvae", None) is not None:
-        size = frames.vqvae.config.codebook_size
-    if size is None:
-        raise ValueError(f"{type(frames).__name__}: no codebook_size to record with the shards")
-    return int(size)
-
-
-def _text_fingerprint(text_tokenizer: Any) -> str:
-    backend = getattr(text_tokenizer, "backend_tokenizer", None)
-    blob = backend.to_str() if backend is not None else repr(text_tokenizer)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-@dataclass
-class Tokenizers:
-    """The three tokenizers a sample needs."""
-
-    action: Any
-    """OmniSAT (or any :class:`~omnisat_train.tokenizer.base.ActionTokenizer`) fitted on this embodiment."""
-    frames: FrameTokenizer | None
-    """VQ adapter; None is allowed only when no embodiment has camera views."""
-    text: Any
-    """Hugging Face tokenizer for the instruction (``PreTrainedTokenizerFast``)."""
-    _vq_fp: str | None = field(default=None, init=False, repr=False)
-
-    def _vq_fingerprint(self) -> str:
-        if self.frames is None:
-            return ""
-        if self._vq_fp is None:
-            self._vq_fp = vq_fingerprint(self.frames)  # hashing the weights once per run is enough
-        return self._vq_fp
-
-    def fingerprint(self, spec: EmbodimentSpec) -> dict[str, str]:
-        return {
-            "action_tokenizer_hash": self.action.content_hash,
-            "spec": spec.tokenization_hash,
-            "vq": self._vq_fingerprint() if spec.camera_views else "",
-            "text_tokenizer": _text_fingerprint(self.text),
-        }
-
-
-def tokenize_episodes(
-    episodes: Sequence[Episode],
-    spec: EmbodimentSpec,
-    tok: Tokenizers,
-    *,
-    vq_batch_size: int = 64,
-    store_actions: bool = True,
-) -> list[TokenizedEpisode]:
-    """Good episodes of one embodiment -> :class:`TokenizedEpisode` records, every model call batched."""
-    if not episodes:
-        return []
-    starts = [spec.keyframe_starts(len(ep)) for ep in episodes]
-    h = spec.chunk_steps
-    # Actions: every chunk of every episode in one encode call (they all have the same length).
-    chunks = np.stack([ep.actions[t : t + h] for ep, st in zip(episodes, starts) for t in st])
-    ids = tok.action.encode(chunks, embodiment=spec.name)
-    # Frames: every (keyframe, view) image, encoded in batches; images of one embodiment share one size.
-    grids: list[np.ndarray] = []
-    if spec.camera_views:
-        if tok.frames is None:
-            raise ValueError(f"embodiment {spec.name!r} has camera views but no VQ adapter was given")
-        sizes = {ep.frames.shape[2:4] for ep in episodes}
-        if len(sizes) > 1:
-            odd = next(ep for ep in episodes if ep.frames.shape[2:4] != episodes[0].frames.shape[2:4])
-            raise ValueError(
-                f"embodiment {spec.name!r}: episode {odd.episode_id} has {odd.frames.shape[2:4]} frames, "
-                f"{episodes[0].episode_id} has {episodes[0].frames.shape[2:4]}; resize to one size in the reader"
-            )
-        images = np.stack(
-            [
-                ep.frames[t, v]
-                for ep, st in zip(episodes, starts)
-                for t in st
-                for v in range(len(spec.camera_views))
-            ]
-        )
-        for i in range(0, len(images), vq_batch_size):
-            grids.extend(np.asarray(g) for g in tok.frames.encode(images[i : i + vq_batch_size]))
-    texts = [ep.instruction or "" for ep in episodes]
-    text_ids = tok.text(texts, add_special_tokens=False)["input_ids"]
-
-    out, c, g = [], 0, 0
-    nv = len(spec.camera_views)
-    for ep, st, instr in zip(episodes, starts, text_ids):
-        frames = []
-        for _ in st:
-            frames.append(FrameTokens(views=grids[g : g + nv], action_ids=np.asarray(ids[c], dtype=np.int32)))
-            c, g = c + 1, g + nv
-        meta = {
-            "fps": spec.fps,
-            "chunk_steps": h,
-            "keyframe_steps": st,
-            "camera_views": list(spec.camera_views),
-            CONTENT_HASH_KEY: tok.action.content_hash,
-            "instruction": ep.instruction or "",
-            "source": Path(str(ep.meta.get("source", spec.source.path))).name,
-        }
-        actions = np.stack([ep.actions[t : t + h] for t in st]) if store_actions else None
-        out.append(
-            TokenizedEpisode(
-                ep.episode_id, spec.name, np.asarray(instr, dtype=np.int32), frames, actions, meta
-            )
-        )
-    return out
 
 
 # --------------------------------------------------------------------------------------------- the run
@@ -371,6 +74,22 @@ def tokenize_episodes(
 
 def shard_name(index: int) -> str:
     return f"shard-{index:06d}"
+
+
+def _num_shards(num_episodes: int, episodes_per_shard: int) -> int:
+    """Shards in the plan: ``episodes_per_shard`` consecutive episodes each, the last one possibly shorter."""
+    return -(-num_episodes // episodes_per_shard)
+
+
+def _finished_journal(journal: Path, root: Path) -> dict[str, Any]:
+    """The journal entry of a finished shard; one from an older pretokenize (format 1: no checksums) is refused."""
+    done = read_journal(journal)
+    if any("checksums" not in e for e in done["episodes"]):
+        raise ShardFormatError(
+            f"{journal}: finished by an older pretokenize (shard format 1, no sample checksums); "
+            f"use a fresh output folder or delete {root}"
+        )
+    return done
 
 
 @dataclass
@@ -491,7 +210,7 @@ def pretokenize_embodiment(
     _norm_stats(spec, episodes, tok, root, rank)
     fingerprint = tok.fingerprint(spec)
     result = PretokenizeResult(spec.name, root)
-    mine = list(range(rank, -(-len(episodes) // episodes_per_shard), world_size))
+    mine = list(range(rank, _num_shards(len(episodes), episodes_per_shard), world_size))
     bar = tqdm(
         total=sum(len(ids[i * episodes_per_shard : (i + 1) * episodes_per_shard]) for i in mine),
         desc=f"pretokenize {spec.name} [rank {rank}]",
@@ -507,12 +226,7 @@ def pretokenize_embodiment(
         )
         journal = root / f"{shard_name(s)}.json"
         if journal.is_file():
-            done = read_journal(journal)
-            if any("checksums" not in e for e in done["episodes"]):
-                raise ShardFormatError(
-                    f"{journal}: finished by an older pretokenize (shard format 1, no sample checksums); "
-                    f"use a fresh output folder or delete {root}"
-                )
+            done = _finished_journal(journal, root)
             if done.get("fingerprint") != shard_fp:
                 raise ShardFormatError(
                     f"{journal}: finished with a different setup ({done.get('fingerprint')} vs {shard_fp}); "
@@ -538,7 +252,7 @@ def finalize_shard_set(
 ) -> dict[str, Any]:
     """Check every shard is done, then write ``meta.json`` and ``report.json`` (call once, after all ranks)."""
     root = Path(out_dir) / spec.name
-    n_shards = -(-num_episodes // episodes_per_shard)
+    n_shards = _num_shards(num_episodes, episodes_per_shard)
     missing = [shard_name(i) for i in range(n_shards) if not (root / f"{shard_name(i)}.json").is_file()]
     if missing:
         raise ShardFormatError(
@@ -550,12 +264,7 @@ def finalize_shard_set(
         {"instruction_tokens": 0, "vq_tokens": 0, "action_tokens": 0, "frames": 0},
     )
     for i in range(n_shards):
-        journal = root / f"{shard_name(i)}.json"
-        j = read_journal(journal)
-        if any("checksums" not in e for e in j["episodes"]):
-            raise ShardFormatError(
-                f"{journal}: no sample checksums (shard format 1); re-run it in a fresh folder"
-            )
+        j = _finished_journal(root / f"{shard_name(i)}.json", root)
         skipped.extend(j["skipped"])
         if j["shard"]:
             shards.append({"file": j["shard"], "num_samples": len(j["episodes"])})
@@ -570,7 +279,7 @@ def finalize_shard_set(
         "action_tokenizer_hash": fp["action_tokenizer_hash"],
         "action_vocab_size": int(tok.action.vocab_size),
         # Id ranges the readers check every sample against; the training run takes its visual codebook from here.
-        "vq_codebook_size": _frames_codebook_size(tok.frames) if spec.camera_views else None,
+        "vq_codebook_size": frames_codebook_size(tok.frames) if spec.camera_views else None,
         "text_vocab_size": len(tok.text),
         "checksum": CHECKSUM,
         "fingerprint": fp,
@@ -656,29 +365,6 @@ def process_context() -> tuple[int, int, Callable[[], None] | None]:
     if state.num_processes != world:
         raise RuntimeError(f"WORLD_SIZE={world} but accelerate sees {state.num_processes} process(es)")
     return state.process_index, state.num_processes, state.wait_for_everyone
-
-
-def load_tokenizers(action_tokenizer: str | Path, text_tokenizer: str | Path, vqvae: str | Path | None, *,
-                    device: str | None = None, vq_batch_size: int = 64) -> Tokenizers:  # fmt: skip
-    """Load the three tokenizers from local directories (``save_pretrained`` outputs); the VQ model goes to
-    ``device`` (default: this process's GPU when there is one)."""
-    from transformers import AutoTokenizer, Emu3VQVAE
-
-    from omnisat_train.core.vision import VQImageEncoder
-    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
-
-    if device is None:
-        local = int(os.environ.get("LOCAL_RANK", "0"))
-        device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
-    frames = None
-    if vqvae is not None:
-        model = Emu3VQVAE.from_pretrained(vqvae).to(device).eval()
-        frames = VQImageEncoder(model, batch_size=vq_batch_size)
-    return Tokenizers(
-        action=OmniSATTokenizer.from_pretrained(action_tokenizer),
-        frames=frames,
-        text=AutoTokenizer.from_pretrained(text_tokenizer),
-    )
 
 
 def run_pretokenize(

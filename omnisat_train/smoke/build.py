@@ -30,7 +30,9 @@ import torch
 
 from omnisat_train.atomic import atomic_directory, atomic_write_json
 from omnisat_train.data.embodiment import EmbodimentSpec, load_embodiment_specs
-from omnisat_train.data.pretokenize import Tokenizers, pretokenize, read_spec_episodes
+from omnisat_train.data.pretokenize import pretokenize
+from omnisat_train.data.spec_episodes import read_spec_episodes
+from omnisat_train.data.tokenization import Tokenizers
 from omnisat_train.smoke import DATA_DIR
 
 #: The bundled raw episodes (package data; see smoke/data/README.md for sources and licenses).

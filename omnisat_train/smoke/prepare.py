@@ -68,7 +68,9 @@ def _pretokenize(art: SmokeArtifacts, action_tokenizer: Any, out: Path, embodime
 
     from omnisat_train.core.vision import VQImageEncoder
     from omnisat_train.data.embodiment import load_embodiment_specs
-    from omnisat_train.data.pretokenize import Tokenizers, pretokenize, read_spec_episodes
+    from omnisat_train.data.pretokenize import pretokenize
+    from omnisat_train.data.spec_episodes import read_spec_episodes
+    from omnisat_train.data.tokenization import Tokenizers
 
     specs = load_embodiment_specs(SMOKE_SPECS)
     unknown = set(embodiments) - set(specs)

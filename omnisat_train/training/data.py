@@ -28,7 +28,8 @@ import numpy as np
 
 from omnisat_train.core.records import TokenizedEpisode
 from omnisat_train.data.mixing import Mixture, SourceIndex, load_mixture, vq_codebook_size
-from omnisat_train.data.shards import ShardFormatError, ShardSet, read_journal
+from omnisat_train.data.shard_format import ShardFormatError, read_journal
+from omnisat_train.data.shards import ShardSet
 from omnisat_train.tokenizer.registry import load_action_tokenizer
 
 log = logging.getLogger(__name__)

@@ -32,7 +32,8 @@ import torch
 from omnisat_train.core.packing import PackedBatch, PackingCollator
 from omnisat_train.core.sequence import SampleBuilder, SampleConfig
 from omnisat_train.core.vision import ImageLayout
-from omnisat_train.data.mixing import MixtureLoader, Packing, SourceIndex
+from omnisat_train.data.loader import MixtureLoader, Packing
+from omnisat_train.data.mixing import SourceIndex
 from omnisat_train.training import data as rundata
 from omnisat_train.training.checkpoint import TrainingProgress
 from omnisat_train.training.checkpointer import Checkpointer

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from omnisat_train.data.embodiment import load_embodiment_specs
-from omnisat_train.data.pretokenize import Tokenizers, load_tokenizers, read_spec_episodes
+from omnisat_train.data.spec_episodes import read_spec_episodes
+from omnisat_train.data.tokenization import Tokenizers, load_tokenizers
 from omnisat_train.smoke.build import SMOKE_SPECS, build_smoke_shards
 
 

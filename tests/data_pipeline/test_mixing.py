@@ -8,15 +8,9 @@ import numpy as np
 import pytest
 
 from omnisat_train.core.packing import PackingCollator
-from omnisat_train.data.mixing import (
-    Mixture,
-    MixtureLoader,
-    MixtureSource,
-    MixtureStream,
-    Packing,
-    load_mixture,
-)
-from omnisat_train.data.shards import ShardFormatError
+from omnisat_train.data.loader import MixtureLoader, Packing
+from omnisat_train.data.mixing import Mixture, MixtureSource, MixtureStream, load_mixture
+from omnisat_train.data.shard_format import ShardFormatError
 from omnisat_train.smoke.build import smoke_sample_builder
 
 MIX = load_mixture("cpu_smoke")

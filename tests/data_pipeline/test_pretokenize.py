@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from omnisat_train.data.embodiment import EmbodimentSpec, SourceSpec, load_embodiment_specs
-from omnisat_train.data.pretokenize import (
-    finalize_shard_set,
-    pretokenize,
-    pretokenize_embodiment,
-    read_spec_episodes,
-)
-from omnisat_train.data.shards import ShardFormatError, ShardSet
+from omnisat_train.data.pretokenize import finalize_shard_set, pretokenize, pretokenize_embodiment
+from omnisat_train.data.shard_format import ShardFormatError
+from omnisat_train.data.shards import ShardSet
+from omnisat_train.data.spec_episodes import read_spec_episodes
+from omnisat_train.data.tokenization import load_tokenizers
 from omnisat_train.smoke.build import SMOKE_DATA_DIR
+from omnisat_train.tokenizer.fit import EmbodimentData
+from omnisat_train.tokenizer.registry import fit_action_tokenizer
 
 
 def shard_bytes(root: Path) -> dict[str, bytes]:
@@ -138,6 +138,37 @@ def test_norm_stats_are_computed_once_and_checked(smoke_specs, smoke_episodes, s
     with pytest.raises(ValueError, match="normalization does not fit"):
         pretokenize_embodiment(dataclasses.replace(spec, norm_stats=None), smoke_tokenizers, tmp_path / "mm",
                                episodes=mm, progress=False)  # fmt: skip
+
+
+def test_a_saved_baseline_tokenizer_pretokenizes(smoke, smoke_specs, smoke_episodes, tmp_path):
+    """``load_tokenizers`` reads a saved action tokenizer of any kind: a binning one (a member per embodiment) loads
+    from its folder and pretokenizes the human set (no camera views, so no VQ model) under its own content hash."""
+    datasets = [
+        EmbodimentData(n, [e.actions for e in smoke_episodes[n]], smoke_specs[n].layout)
+        for n in ("robot", "human")
+    ]
+    binning = fit_action_tokenizer("binning", datasets, chunk_len={"robot": 5, "human": 30})
+    binning.save_pretrained(tmp_path / "binning")
+    tok = load_tokenizers(tmp_path / "binning", smoke.text_tokenizer, None, device="cpu")
+    assert type(tok.action) is type(binning) and tok.action.content_hash == binning.content_hash
+
+    spec, episodes = smoke_specs["human"], smoke_episodes["human"]
+    metas = pretokenize([spec], tok, tmp_path / "out", episodes={"human": episodes}, episodes_per_shard=3,
+                        progress=False)  # fmt: skip
+    meta = metas["human"]
+    assert (meta["action_tokenizer_hash"], meta["action_vocab_size"]) == (binning.content_hash, 256)
+    assert meta["vq_codebook_size"] is None and meta["counts"]["episodes"] == 7 and len(meta["shards"]) == 3
+    written = list(ShardSet.open(tmp_path / "out" / "human", expect_content_hash=binning.content_hash))
+    assert [r.episode_id for r in written] == [e.episode_id for e in episodes]
+    h = spec.chunk_steps
+    for ep, rec in zip(episodes, written):
+        chunks = np.stack([ep.actions[t : t + h] for t in spec.keyframe_starts(len(ep))])
+        ids = [f.action_ids.tolist() for f in rec.frames]
+        assert ids == binning.encode(chunks, embodiment="human")
+        assert all(len(p) == h * spec.layout.dim for p in ids)  # binning: one token per value
+        np.testing.assert_array_equal(rec.actions, chunks.astype(np.float32))
+        decoded = binning.decode(ids, h, embodiment="human")
+        assert np.abs(decoded - chunks).mean() < 1e-3  # metres: 256 bins over keypoint ranges of a few cm
 
 
 def test_spec_file_and_conversions(tmp_path):

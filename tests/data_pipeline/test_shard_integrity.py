@@ -14,18 +14,18 @@ import pytest
 
 from omnisat_train.core.packing import PackingCollator
 from omnisat_train.core.vision import ImageLayout
+from omnisat_train.data.loader import MixtureLoader, Packing
 from omnisat_train.data.mixing import (
     Mixture,
-    MixtureLoader,
     MixtureSource,
     MixtureStream,
-    Packing,
     SourceIndex,
     load_mixture,
     vq_codebook_size,
 )
 from omnisat_train.data.pretokenize import pretokenize_embodiment
-from omnisat_train.data.shards import SHARD_FORMAT, ShardFormatError, ShardReader, ShardSet, decode_episode
+from omnisat_train.data.shard_format import SHARD_FORMAT, ShardFormatError, decode_episode
+from omnisat_train.data.shards import ShardReader, ShardSet
 from omnisat_train.smoke.build import smoke_sample_builder
 from omnisat_train.training.data import estimate_steps_per_epoch, prepare_data, split_holdout
 

@@ -9,16 +9,9 @@ import pytest
 import webdataset as wds
 
 from omnisat_train.core.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode
-from omnisat_train.data.pretokenize import tokenize_episodes
-from omnisat_train.data.shards import (
-    ShardFormatError,
-    ShardReader,
-    ShardSet,
-    decode_episode,
-    encode_episode,
-    read_shard,
-    write_shard,
-)
+from omnisat_train.data.shard_format import ShardFormatError, decode_episode, encode_episode
+from omnisat_train.data.shards import ShardReader, ShardSet, read_shard, write_shard
+from omnisat_train.data.tokenization import tokenize_episodes
 
 
 def assert_same_episode(a: TokenizedEpisode, b: TokenizedEpisode) -> None:

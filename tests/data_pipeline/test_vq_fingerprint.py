@@ -12,7 +12,7 @@ import torch
 from transformers import Emu3VQVAE
 
 from omnisat_train.core.vision import VQImageEncoder
-from omnisat_train.data.pretokenize import vq_fingerprint, vq_semantic_config
+from omnisat_train.data.tokenization import vq_fingerprint, vq_semantic_config
 from omnisat_train.smoke.build import SEED, tiny_vqvae_config
 
 

@@ -99,7 +99,7 @@ def test_ids_do_not_depend_on_the_batch():
     chunks got other ids alone than in their batch.
     """
     from omnisat_train.data.embodiment import load_embodiment_specs
-    from omnisat_train.data.pretokenize import read_spec_episodes
+    from omnisat_train.data.spec_episodes import read_spec_episodes
     from omnisat_train.episodes.episode import Episode
     from omnisat_train.smoke.build import SMOKE_SPECS
 

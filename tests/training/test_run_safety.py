@@ -93,7 +93,7 @@ def test_a_2048_id_action_vocabulary_starts_with_wandb_offline(smoke_dir, tmp_pa
     """The default OmniSAT vocabulary (2048) is over wandb's 512-bin histogram limit; the run-start logging
     bins it instead of crashing before step 1."""
     from omnisat_train.data.embodiment import load_embodiment_specs
-    from omnisat_train.data.pretokenize import read_spec_episodes
+    from omnisat_train.data.spec_episodes import read_spec_episodes
     from omnisat_train.smoke.build import SMOKE_SPECS, smoke_omnisat_config
     from omnisat_train.tokenizer.omnisat import EmbodimentData, OmniSATTokenizer
 

@@ -269,7 +269,7 @@ def test_local_checkpoint_directory_is_the_same_code_path(smoke_dir, tmp_path, s
 def test_another_action_tokenizer_gets_its_own_shards(smoke_dir, tmp_path):
     """The loop takes any ActionTokenizer; the smoke episodes are pretokenized for it, keyed by content hash."""
     from omnisat_train.data.embodiment import load_embodiment_specs
-    from omnisat_train.data.pretokenize import read_spec_episodes
+    from omnisat_train.data.spec_episodes import read_spec_episodes
     from omnisat_train.smoke.build import SMOKE_SPECS, smoke_omnisat_config
     from omnisat_train.tokenizer.omnisat import EmbodimentData, OmniSATTokenizer
 
