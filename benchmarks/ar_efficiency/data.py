@@ -62,47 +62,32 @@ def load_data(smoke_dir: Path, holdout: int) -> BenchData:
 
 
 def fit_tokenizer(name: str, data: BenchData, bench: BenchConfig) -> tuple[Any, dict[str, Any]]:
-    """``(tokenizer, its config as json)`` fit on the training episodes of every embodiment."""
-    from omnisat_train.tokenizer.baselines import (
-        BEASTConfig,
-        BEASTTokenizer,
-        BinningConfig,
-        BinningTokenizer,
-        FASTConfig,
-        FASTTokenizer,
-    )
-    from omnisat_train.tokenizer.baselines.multi import PerEmbodimentTokenizer
+    """``(tokenizer, its config as json)`` fit on the training episodes of every embodiment, through the registry:
+    OmniSAT jointly (its windows: every embodiment's chunk length), a baseline one member per embodiment on every
+    window of its chunk length (stride 1)."""
+    from omnisat_train.tokenizer.baselines import BEASTConfig, BinningConfig, FASTConfig
     from omnisat_train.tokenizer.config import preset
-    from omnisat_train.tokenizer.omnisat import EmbodimentData, OmniSATTokenizer
+    from omnisat_train.tokenizer.fit import EmbodimentData
+    from omnisat_train.tokenizer.registry import fit_action_tokenizer
 
     embs = list(data.specs)
+    datasets = [
+        EmbodimentData(e, [ep.actions for ep in data.train_episodes(e)], data.specs[e].layout) for e in embs
+    ]
     if name == "omnisat":
         lens = sorted({data.specs[e].chunk_steps for e in embs})
         config = preset(bench.omnisat_preset, chunk_len=lens[0], extra_chunk_lens=tuple(lens[1:]),
                         **dict(bench.omnisat_overrides))  # fmt: skip
-        fit_data = [
-            EmbodimentData(e, [ep.actions for ep in data.train_episodes(e)], data.specs[e].layout)
-            for e in embs
-        ]
-        tok = OmniSATTokenizer.fit(fit_data, config=config, progress=False)
+        tok = fit_action_tokenizer("omnisat", datasets, config, progress=False)
         return tok, {"preset": bench.omnisat_preset, **config.to_dict()}
-    kinds = {
-        "fast": (FASTTokenizer, FASTConfig(scale=10.0), False),
-        "beast": (BEASTTokenizer, BEASTConfig(), True),
-        "binning": (BinningTokenizer, BinningConfig(num_bins=256), True),
-    }
-    if name not in kinds:
+    configs = {"fast": FASTConfig(scale=10.0), "beast": BEASTConfig(), "binning": BinningConfig(num_bins=256)}
+    if name not in configs:
         raise ValueError(f"unknown tokenizer {name!r}; known: {TOKENIZERS}")
-    cls, config, shared = kinds[name]
-    members = {
-        e: cls.fit([ep.actions for ep in data.train_episodes(e)], data.specs[e].layout, config, embodiment=e,
-                   chunk_len=data.specs[e].chunk_steps, stride=1)
-        for e in embs
-    }  # fmt: skip
-    return PerEmbodimentTokenizer(members, shared_ids=shared), {
-        **dataclasses.asdict(config),
-        "shared_ids": shared,
-    }
+    config = configs[name]
+    tok = fit_action_tokenizer(
+        name, datasets, config, chunk_len={e: data.specs[e].chunk_steps for e in embs}, stride=1
+    )
+    return tok, {**dataclasses.asdict(config), "shared_ids": tok.shared_ids}
 
 
 def tokenizer_stats(tok: Any, data: BenchData) -> dict[str, Any]:
@@ -134,15 +119,14 @@ def tokenizer_stats(tok: Any, data: BenchData) -> dict[str, Any]:
 
 
 def load_run_tokenizers(result: dict[str, Any]) -> dict[str, Any]:
-    """Each record's action tokenizer, from its run's checkpoint (``pretrained_model/action_tokenizer``)."""
-    from omnisat_train.tokenizer.baselines.multi import PerEmbodimentTokenizer
-    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
+    """Each record's action tokenizer, from its run's checkpoint (``pretrained_model/action_tokenizer``), checked
+    against the content hash the record carries."""
+    from omnisat_train.tokenizer.registry import load_action_tokenizer
 
     out = {}
     for r in result["records"]:
         path = Path(r["checkpoint"]) / "pretrained_model" / "action_tokenizer"
-        cls = OmniSATTokenizer if r["tokenizer"] == "omnisat" else PerEmbodimentTokenizer
-        tok = cls.from_pretrained(path)
+        tok = load_action_tokenizer(path)
         if tok.content_hash != r["content_hash"]:
             raise ValueError(f"{path}: content hash {tok.content_hash}, the record says {r['content_hash']}")
         out[r["tokenizer"]] = tok

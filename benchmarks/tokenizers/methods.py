@@ -10,50 +10,46 @@ from typing import Any
 import numpy as np
 
 from benchmarks.tokenizers.measure import measure
-from omnisat_train.tokenizer.baselines import (
-    BEASTConfig,
-    BEASTTokenizer,
-    BinningTokenizer,
-    FASTConfig,
-    FASTTokenizer,
-)
+from omnisat_train.tokenizer.baselines import BEASTConfig, FASTConfig
 from omnisat_train.tokenizer.baselines.synthetic import synthetic_split
+from omnisat_train.tokenizer.fit import EmbodimentData
 from omnisat_train.tokenizer.layout import ActionLayout
+from omnisat_train.tokenizer.registry import fit_action_tokenizer
 
 #: The reference FAST processor (scale 10, vocab 2048) on :func:`synthetic_split`'s set (400/100 episodes of 300
 #: steps, chunks of 30 at stride 5), as published: mean tokens per chunk and MAE in the set's normalized units.
 REFERENCE_FAST = {"tokens_mean": 19.5, "mae_norm": 1.03e-2}
 
 
-def baseline_grid(quick: bool, T: int) -> list[tuple[str, type, Any]]:
+def baseline_grid(quick: bool, T: int) -> list[tuple[str, str, Any]]:
+    """``(label, registry kind, config)`` of every baseline run (config ``None``: the kind's defaults)."""
     # Scales 2 and 3 reach the coarse errors (3e-2 and above) where spline+VQ tokenizers compete.
     fast_scales = [5, 10, 20] if quick else [2, 3, 5, 10, 20, 50, 100]
     vocabs = [2048] if quick else [1024, 2048]
-    grid: list[tuple[str, type, Any]] = []
+    grid: list[tuple[str, str, Any]] = []
     for s in fast_scales:
         for v in vocabs:
-            grid.append((f"FAST s{s} v{v}", FASTTokenizer, FASTConfig(scale=s, vocab_size=v)))
+            grid.append((f"FAST s{s} v{v}", "fast", FASTConfig(scale=s, vocab_size=v)))
     grid.append(
-        (
-            "FAST-refsplit s10 v2048",
-            FASTTokenizer,
-            FASTConfig(scale=10, vocab_size=2048, word_split="reference"),
-        )
+        ("FAST-refsplit s10 v2048", "fast", FASTConfig(scale=10, vocab_size=2048, word_split="reference"))
     )
     if not quick:
         for s in (2, 3, 5, 10, 20):
             grid.append(
-                (
-                    f"FAST-dofmajor s{s} v2048",
-                    FASTTokenizer,
-                    FASTConfig(scale=s, vocab_size=2048, order="dof"),
-                )
+                (f"FAST-dofmajor s{s} v2048", "fast", FASTConfig(scale=s, vocab_size=2048, order="dof"))
             )
     for n in [5, 10] if quick else [5, 8, 10]:
         if n <= T:
-            grid.append((f"BEAST N{n}", BEASTTokenizer, BEASTConfig(num_basis=n)))
-    grid.append(("Binning 256", BinningTokenizer, None))
+            grid.append((f"BEAST N{n}", "beast", BEASTConfig(num_basis=n)))
+    grid.append(("Binning 256", "binning", None))
     return grid
+
+
+def fit_baseline(kind: str, name: str, chunks: Any, layout: ActionLayout, cfg: Any) -> Any:
+    """A baseline of ``kind`` fit on ready chunks ``[N, T, D]`` (``chunk_len=None``: the array is not cut again)
+    of one embodiment, through the registry; the member for ``name``."""
+    tok = fit_action_tokenizer(kind, [EmbodimentData(name, chunks, layout)], cfg, chunk_len=None)
+    return tok.members[name]
 
 
 def omnisat_grid(quick: bool, steps: int, T: int) -> list[tuple[str, Any]]:
@@ -122,21 +118,18 @@ def _omnisat_fit_settings(steps: int) -> dict[str, Any]:
 def fit_omnisat(data: dict, cfg: Any, *, stride10: bool = False) -> tuple[Any, float]:
     """Fit on the train split's *episodes* (windows drawn at every start, stride 1) or, as the old protocol, on its
     stride-10 chunks only (``stride10``)."""
-    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
-
     episodes = list(data["train_chunks"]) if stride10 else [e.actions for e in data["train"]]
     t0 = time.perf_counter()
-    tok = OmniSATTokenizer.fit(episodes, data["layout"], cfg, embodiment=data["name"], progress=False)
+    tok = fit_action_tokenizer("omnisat", [EmbodimentData(data["name"], episodes, data["layout"])], cfg,
+                               progress=False)  # fmt: skip
     return tok, time.perf_counter() - t0
 
 
 def fit_pooled(datas: list[dict], cfg: Any) -> tuple[Any, float]:
     """One tokenizer over every dataset (the unified token space): shared group codebooks, per-dataset stats."""
-    from omnisat_train.tokenizer.omnisat import EmbodimentData, OmniSATTokenizer
-
     t0 = time.perf_counter()
-    tok = OmniSATTokenizer.fit(
-        [EmbodimentData(d["name"], [e.actions for e in d["train"]], d["layout"]) for d in datas], config=cfg,
+    tok = fit_action_tokenizer(
+        "omnisat", [EmbodimentData(d["name"], [e.actions for e in d["train"]], d["layout"]) for d in datas], cfg,
         progress=False,
     )  # fmt: skip
     return tok, time.perf_counter() - t0
@@ -155,7 +148,7 @@ def synthetic_fast_check() -> list[dict[str, Any]]:
         ("FAST s10 v2048", FASTConfig(scale=10, vocab_size=2048)),
     ]:
         t0 = time.perf_counter()
-        tok = FASTTokenizer.fit(train, lay, cfg)
+        tok = fit_baseline("fast", "synthetic", train, lay, cfg)
         fit_s = time.perf_counter() - t0
         ids = tok.encode(test)
         lengths = np.array([len(i) for i in ids])
@@ -188,12 +181,12 @@ def synthetic_fast_check() -> list[dict[str, Any]]:
 
 def run_baselines(data: dict, quick: bool, methods: set[str], only: set[str] | None = None) -> list[dict]:
     out = []
-    for label, cls, cfg in baseline_grid(quick, data["T"]):
+    for label, kind, cfg in baseline_grid(quick, data["T"]):
         if label.split()[0].split("-")[0].lower() not in methods or (only is not None and label not in only):
             continue
         t0 = time.perf_counter()
         try:
-            tok = cls.fit(data["train_chunks"], data["layout"], cfg, embodiment=data["name"])
+            tok = fit_baseline(kind, data["name"], data["train_chunks"], data["layout"], cfg)
         except ValueError as e:  # e.g. FAST: alphabet larger than the vocab at this scale
             print(f"  {label}: not fitted ({e})", flush=True)
             continue
@@ -240,9 +233,9 @@ def throughput_run(data: dict) -> list[dict]:
     from omnisat_train.tokenizer.config import OmniSATConfig, preset
 
     out = []
-    for label, cls, cfg in baseline_grid(False, data["T"]):
+    for label, kind, cfg in baseline_grid(False, data["T"]):
         if label in ("FAST s10 v2048", "FAST-dofmajor s10 v2048"):
-            tok = cls.fit(data["train_chunks"], data["layout"], cfg, embodiment=data["name"])
+            tok = fit_baseline(kind, data["name"], data["train_chunks"], data["layout"], cfg)
             out.append(measure(data, f"{label} (throughput run)", cfg, tok, 0.0))
     fast = _omnisat_fit_settings(50)
     for label, cfg in [("OmniSAT default", OmniSATConfig(**fast)), ("OmniSAT paper", preset("paper", **fast)),

@@ -126,9 +126,10 @@ def _load_or_build_vqvae(path: Path):
 def _load_or_fit_action_tokenizer(path: Path, specs: dict[str, EmbodimentSpec], episodes: dict):
     from omnisat_train.episodes.episode import Episode
     from omnisat_train.tokenizer.omnisat import EmbodimentData, OmniSATTokenizer
+    from omnisat_train.tokenizer.registry import load_action_tokenizer
 
     if (path / "tokenizer_config.json").is_file():
-        return OmniSATTokenizer.from_pretrained(path)
+        return load_action_tokenizer(path)
     data = [
         EmbodimentData(name, [e.actions for e in episodes[name] if isinstance(e, Episode)], spec.layout)
         for name, spec in specs.items()
@@ -245,10 +246,10 @@ def smoke_sample_builder(artifacts: SmokeArtifacts, max_length: int = 8192):
     from omnisat_train.core.sequence import SampleBuilder, SampleConfig
     from omnisat_train.core.vision import ImageLayout
     from omnisat_train.core.vocab import ActionVocab
-    from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
+    from omnisat_train.tokenizer.registry import load_action_tokenizer
 
     text = PreTrainedTokenizerFast.from_pretrained(artifacts.text_tokenizer)
-    action = OmniSATTokenizer.from_pretrained(artifacts.action_tokenizer)
+    action = load_action_tokenizer(artifacts.action_tokenizer)
     first, size, embs = len(text), action.vocab_size, tuple(action.embodiments)
     vocab = ActionVocab(
         first_id=first, size=size, action_start_id=first + size, action_end_id=first + size + 1,

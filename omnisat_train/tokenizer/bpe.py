@@ -1,6 +1,6 @@
 """Lossless BPE over integer symbol streams, with Hugging Face ``tokenizers``.
 
-Each base symbol (a code of some group, see :mod:`omnisat_train.tokenizer.omnisat`) becomes one private-use Unicode
+Each base symbol (a code of some group, see :mod:`omnisat_train.tokenizer.stream`) becomes one private-use Unicode
 character; a plain ``models.BPE`` is trained with no normalizer and no pre-tokenizer, every base character in the
 initial alphabet. That avoids what FAST's byte-level setup does: UTF-8 splitting of multi-byte symbols, regex word
 splits, and silent drops of symbols unseen in training. Decoding is a table lookup (vectorized in numpy).

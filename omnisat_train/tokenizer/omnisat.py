@@ -8,31 +8,27 @@
 Encode accepts values up to ``config.encode_margin`` normalized units beyond the robust range [-1, 1] (or within the
 fitted min/max, whichever is wider); a chunk beyond raises naming chunk, step, DoF and value, or with ``clip=True``
 is clipped there and reported (:meth:`OmniSATTokenizer.encode_report`), the contract the baselines follow too.
+
+This module builds the tokenizer and runs its pipeline (encode / decode). The rest lives next to it: the layout of
+a chunk's code stream and reading decoded symbols back into codes in ``stream.py``; fitting in ``fit.py``;
+measurement (``evaluate``, ``spline_roundtrip``, ``codebook_usage``) in ``omnisat_metrics.py``; the saved
+directory, the content hash and ``inspect`` in ``omnisat_files.py``.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import json
-import os
 from collections.abc import Iterable, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import save_file
 from torch import nn
 
-from ..atomic import atomic_directory
-from .artifacts import malformed, read_json, read_optional_json, read_safetensors, read_text
 from .base import (
     ChunkInput,
     DecodeResult,
     EncodeReport,
     as_chunk_batches,
-    as_chunk_list,
     as_horizon,
     as_id_batch,
     check_in_range,
@@ -45,10 +41,10 @@ from .fit import EmbodimentData, fit_tokenizer
 from .grammar import PacketGrammar
 from .layout import ActionLayout
 from .normalize import NormStats
+from .omnisat_files import OmniSATFilesMixin
+from .omnisat_metrics import OmniSATMetricsMixin
 from .rvq import ResidualVQ
-
-FORMAT_VERSION = 1
-_FILES = ("tokenizer_config.json", "norm_stats.json", "codebooks.safetensors", "bpe.json")
+from .stream import CodeStream, symbol_offsets
 
 
 class ResidualMLP(nn.Module):
@@ -64,35 +60,7 @@ class ResidualMLP(nn.Module):
         return x + self.net(x)
 
 
-class _Stream:
-    """Where every base symbol of one embodiment's code stream comes from: (group, DoF, level) and its range."""
-
-    def __init__(self, layout: ActionLayout, tok: OmniSATTokenizer) -> None:
-        cfg = tok.config
-        entries = []  # (group, position of the DoF within the group, level)
-        for g, dims in layout.groups.items():
-            for j in range(len(dims)):
-                for lvl in range(cfg.group(g).num_levels):
-                    entries.append((g, j, lvl))
-        if cfg.order == "level_major":
-            entries.sort(key=lambda e: e[2])  # stable: within a level, DoFs keep group order
-        self.entries = entries
-        self.length = len(entries)
-        self.lo = np.array([tok.symbol_offset(g, lvl) for g, _, lvl in entries], dtype=np.int64)
-        self.hi = self.lo + np.array(
-            [tok.config.group(g).codebook_size for g, _, _ in entries], dtype=np.int64
-        )
-        # For each group, the stream positions of its codes as a [|g|, L] index matrix.
-        self.index = {}
-        for g, dims in layout.groups.items():
-            m = np.zeros((len(dims), cfg.group(g).num_levels), dtype=np.int64)
-            for pos, (gg, j, lvl) in enumerate(entries):
-                if gg == g:
-                    m[j, lvl] = pos
-            self.index[g] = m
-
-
-class OmniSATTokenizer:
+class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
     """Encode action chunks of any length to compact token ids and back. See the module docstring."""
 
     def __init__(
@@ -146,18 +114,8 @@ class OmniSATTokenizer:
         )
         self.modules.eval()
         # Base-symbol alphabet: per group (shared by levels) or per (group, level).
-        self._offsets: dict[tuple[str, int], int] = {}
-        off = 0
-        for g in self.group_names:
-            size = config.group(g).codebook_size
-            for lvl in range(config.group(g).num_levels):
-                self._offsets[(g, lvl)] = off
-                if config.symbol_map == "group_level":
-                    off += size
-            if config.symbol_map == "group":
-                off += size
-        self.alphabet_size = off
-        self._streams = {name: _Stream(lay, self) for name, lay in layouts.items()}
+        self._offsets, self.alphabet_size = symbol_offsets(self.group_names, config)
+        self._streams = {name: CodeStream(lay, config, self._offsets) for name, lay in layouts.items()}
         self.bpe = bpe
         self.fit_report = fit_report or {}
         self._hash: str | None = None
@@ -359,7 +317,7 @@ class OmniSATTokenizer:
         emb = self._embodiment(embodiment)
         horizon = as_horizon(horizon)
         flat, lengths = as_id_batch(ids)
-        codes, repairs = self._symbols_to_codes(flat, lengths, emb)
+        codes, repairs = self._streams[emb].to_codes(*self.bpe.decode_arrays(flat, lengths))
         if strict and any(repairs):
             i = next(i for i, r in enumerate(repairs) if r)
             raise ValueError(
@@ -370,137 +328,6 @@ class OmniSATTokenizer:
         if strict:
             return actions
         return DecodeResult(actions=actions, valid=np.array([not r for r in repairs]), repairs=repairs)
-
-    def _symbols_to_codes(
-        self, ids: np.ndarray, counts: np.ndarray, emb: str
-    ) -> tuple[np.ndarray, list[str]]:
-        """Flat ids + ids per chunk -> stream-ordered codes ``[B, S]`` (-1 = missing) and per-chunk repairs."""
-        stream = self._streams[emb]
-        flat, lengths, n_bad = self.bpe.decode_arrays(ids, counts)
-        starts = np.cumsum(lengths) - lengths
-        codes = np.full((len(counts), stream.length), -1, dtype=np.int64)
-        repairs = [""] * len(counts)
-        ok_len = (lengths == stream.length) & (n_bad == 0)
-        if ok_len.any():  # fast path: well-formed lengths, check every symbol's range at once
-            rows = np.flatnonzero(ok_len)
-            sym = flat[starts[rows, None] + np.arange(stream.length)[None]]
-            in_range = (sym >= stream.lo) & (sym < stream.hi)
-            codes[rows] = np.where(in_range, sym - stream.lo, -1)
-            n_wrong = (~in_range).sum(1)
-            for i, n in zip(rows[n_wrong > 0], n_wrong[n_wrong > 0], strict=True):
-                repairs[i] = f"{int(n)} codes of the wrong group/level dropped"
-        for i in np.flatnonzero(~ok_len):
-            notes = []
-            if n_bad[i]:
-                notes.append(f"{int(n_bad[i])} out-of-range ids dropped")
-            sym = flat[starts[i] : starts[i] + min(lengths[i], stream.length)]
-            if lengths[i] > stream.length:
-                notes.append(f"{lengths[i] - stream.length} extra codes dropped")
-            elif lengths[i] < stream.length:
-                notes.append(f"{stream.length - lengths[i]} of {stream.length} codes missing, decoded coarse")
-            lo, hi = stream.lo[: len(sym)], stream.hi[: len(sym)]
-            in_range = (sym >= lo) & (sym < hi)
-            if not in_range.all():
-                notes.append(f"{int((~in_range).sum())} codes of the wrong group/level dropped")
-            codes[i, : len(sym)] = np.where(in_range, sym - lo, -1)
-            repairs[i] = "; ".join(notes) or "repaired"
-        return codes, repairs
-
-    # -- measurement ----------------------------------------------------------------------------------------
-    @torch.no_grad()
-    def spline_roundtrip(
-        self, chunks: ChunkInput, embodiment: str | None = None, horizon: int | None = None
-    ) -> list[np.ndarray]:
-        """Fit + evaluate the splines only (no quantization): isolates the consistency-encoding error."""
-        emb = self._embodiment(embodiment)
-        lay = self.layouts[emb]
-        items = as_chunk_list(chunks, lay.dim)
-        out: list[np.ndarray] = [None] * len(items)  # type: ignore[list-item]
-        for rows, x in self._normalized_batches(items, emb, clip=None)[0]:
-            h = horizon or x.shape[1]
-            y = torch.zeros(len(x), h, lay.dim, device=x.device)
-            for g, ctrl in self.control_points(x, emb).items():
-                y[:, :, list(lay.groups[g])] = self.splines[g].evaluate(ctrl, h)
-            y = self.stats[emb].denormalize(y.cpu().numpy())
-            for r, yy in zip(rows, y, strict=True):
-                out[r] = yy.astype(np.float32)
-        return out
-
-    def evaluate(self, chunks: ChunkInput, embodiment: str | None = None) -> dict[str, Any]:
-        """Reconstruction and length metrics on chunks (same T within the call is not required)."""
-        emb = self._embodiment(embodiment)
-        lay, st = self.layouts[emb], self.stats[emb]
-        items = as_chunk_list(chunks, lay.dim)
-        report = self.encode_report(items, emb)  # measurement: out-of-range chunks are clipped and counted
-        ids = report.ids
-        rec, fit, lengths = [], [], np.array([len(i) for i in ids])
-        by_len: dict[int, list[int]] = {}
-        for i, c in enumerate(items):
-            by_len.setdefault(len(c), []).append(i)
-        for t, rows in by_len.items():
-            rec.extend(zip(rows, self.decode([ids[r] for r in rows], t, emb), strict=True))
-        rec = [r for _, r in sorted(rec, key=lambda p: p[0])]
-        fit = self.spline_roundtrip(items, emb)
-        x = np.concatenate(items)
-        xr, xf = np.concatenate(rec), np.concatenate(fit)
-        xn, xrn, xfn = (np.asarray(st.normalize(a)) for a in (x, xr, xf))
-        coded = list(lay.coded_dims)
-        err_n = np.abs(xrn - xn)[:, coded]
-        steps = sum(len(c) for c in items)
-        out = {
-            "embodiment": emb,
-            "chunks": len(items),
-            "codes_per_chunk": self.codes_per_chunk(emb),
-            "tokens_mean": float(lengths.mean()),
-            "tokens_p99": float(np.percentile(lengths, 99)),
-            "tokens_max": int(lengths.max()),
-            "values_per_token": float(steps * len(coded) / lengths.sum()),
-            "steps_per_token": float(steps / lengths.sum()),
-            "mae_norm": float(err_n.mean()),
-            "mae_orig": float(np.abs(xr - x)[:, coded].mean()),
-            "max_err_norm": float(err_n.max()),
-            "fit_mae_norm": float(np.abs(xfn - xn)[:, coded].mean()),
-            "outside_fraction": float((np.abs(xn[:, coded]) > 1).mean()),
-            "clipped_fraction": report.clipped_fraction,
-            "group_mae_norm": {g: float(np.abs(xrn - xn)[:, list(d)].mean()) for g, d in lay.groups.items()},
-            "group_mae_orig": {g: float(np.abs(xr - x)[:, list(d)].mean()) for g, d in lay.groups.items()},
-        }
-        out["quant_mae_norm"] = out["mae_norm"] - out["fit_mae_norm"]
-        return out
-
-    def codebook_usage(
-        self, chunks: ChunkInput, embodiment: str | None = None
-    ) -> dict[str, list[dict[str, float]]]:
-        """Per group and level: fraction of codes used and perplexity on these chunks."""
-        emb = self._embodiment(embodiment)
-        codes = self.encode_codes(chunks, emb, clip=True)
-        stream = self._streams[emb]
-        return {
-            g: self.quantizers[g].usage(
-                torch.from_numpy(codes[:, stream.index[g]].reshape(-1, self.config.group(g).num_levels))
-            )
-            for g in self.layouts[emb].groups
-        }
-
-    def inspect(self) -> dict[str, Any]:
-        """A json-able summary: config, embodiments, norm stats, stream lengths, vocab, the fit report."""
-        return {
-            "format_version": FORMAT_VERSION,
-            "content_hash": self.content_hash if self.bpe else None,
-            "vocab_size": self.bpe.vocab_size if self.bpe else None,
-            "alphabet_size": self.alphabet_size,
-            "groups": self.group_names,
-            "embodiments": {
-                n: {
-                    "layout": self.layouts[n].to_dict(),
-                    "codes_per_chunk": self.codes_per_chunk(n),
-                    "norm_stats": self.stats[n].to_dict(),
-                }
-                for n in self.embodiments
-            },
-            "config": self.config.to_dict(),
-            "fit_report": self.fit_report,
-        }
 
     # -- fitting (implementation in fit.py) -----------------------------------------------------------------
     @classmethod
@@ -523,96 +350,6 @@ class OmniSATTokenizer:
             if not datasets or not all(isinstance(d, EmbodimentData) for d in datasets):
                 raise ValueError("fit: pass episodes with a layout, or a non-empty list of EmbodimentData")
         return fit_tokenizer(datasets, config or OmniSATConfig(), cls, progress=progress)
-
-    # -- persistence ----------------------------------------------------------------------------------------
-    def _tensors(self) -> dict[str, torch.Tensor]:
-        sd = self.modules.state_dict()
-        return {k: v.detach().cpu().contiguous() for k, v in sorted(sd.items())}
-
-    def _config_dict(self) -> dict[str, Any]:
-        return {
-            "format_version": FORMAT_VERSION,
-            "tokenizer_class": "OmniSATTokenizer",
-            "config": self.config.to_dict(),
-            "layouts": {n: self.layouts[n].to_dict() for n in self.embodiments},
-        }
-
-    @property
-    def content_hash(self) -> str:
-        """sha256 over config, layouts, norm stats, every tensor and the BPE model (not the fit report)."""
-        if self._hash is None:
-            self._require_bpe()
-            h = hashlib.sha256()
-            h.update(json.dumps(self._config_dict(), sort_keys=True).encode())
-            h.update(
-                json.dumps({n: self.stats[n].to_dict() for n in self.embodiments}, sort_keys=True).encode()
-            )
-            for k, v in self._tensors().items():
-                h.update(k.encode())
-                h.update(v.numpy().tobytes())
-            h.update(self.bpe.to_str().encode())
-            self._hash = h.hexdigest()
-        return self._hash
-
-    def save_pretrained(self, path: str | os.PathLike) -> None:
-        """Write the tokenizer directory atomically (temp dir + rename): json + safetensors, no pickle."""
-        self._require_bpe()
-        path = Path(path)
-        with atomic_directory(path) as tmp:
-            cfg = {**self._config_dict(), "content_hash": self.content_hash}
-            (tmp / "tokenizer_config.json").write_text(json.dumps(cfg, indent=1))
-            (tmp / "norm_stats.json").write_text(
-                json.dumps({n: self.stats[n].to_dict() for n in self.embodiments}, indent=1)
-            )
-            save_file(self._tensors(), str(tmp / "codebooks.safetensors"))
-            (tmp / "bpe.json").write_text(self.bpe.to_str())
-            (tmp / "fit_report.json").write_text(json.dumps(self.fit_report, indent=1))
-
-    @classmethod
-    def from_pretrained(cls, path: str | os.PathLike, device: str = "cpu") -> OmniSATTokenizer:
-        """Load a directory written by :meth:`save_pretrained`. A missing file is a ``FileNotFoundError``, a corrupt
-        or malformed one a :class:`~omnisat_train.tokenizer.artifacts.TokenizerFileError` naming it; a corrupt
-        ``fit_report.json`` (optional, not part of the id mapping) warns and loads without it."""
-        path = Path(path)
-        missing = [f for f in _FILES if not (path / f).is_file()]
-        if missing:
-            raise FileNotFoundError(f"{path}: not an OmniSAT tokenizer directory (missing {missing})")
-        cfg_file, stats_file = path / "tokenizer_config.json", path / "norm_stats.json"
-        codebooks_file, bpe_file = path / "codebooks.safetensors", path / "bpe.json"
-        cfg = read_json(cfg_file)
-        if cfg.get("tokenizer_class") != "OmniSATTokenizer" or cfg.get("format_version") != FORMAT_VERSION:
-            raise ValueError(
-                f"{cfg_file}: unsupported tokenizer class/version {cfg.get('tokenizer_class')}/{cfg.get('format_version')}"
-            )
-        with malformed(cfg_file, "tokenizer config"):
-            # Every field is stored: one missing means another version wrote the file, and today's default for it
-            # could change the ids (and the content hash would not match). Say so instead of a hash mismatch.
-            missing_fields = sorted({f.name for f in dataclasses.fields(OmniSATConfig)} - set(cfg["config"]))
-        if missing_fields:
-            raise ValueError(
-                f"{path}: tokenizer_config.json lacks config fields {missing_fields} (written by another version "
-                "of omnisat-train); refit the tokenizer (the content hash covers every field: adding them by hand "
-                "gives a hash mismatch)"
-            )
-        with malformed(cfg_file, "tokenizer config"):
-            config = OmniSATConfig.from_dict(cfg["config"])
-            layouts = {n: ActionLayout.from_dict(d) for n, d in cfg["layouts"].items()}
-        with malformed(stats_file, "norm stats"):
-            stats = {n: NormStats.from_dict(d) for n, d in read_json(stats_file).items()}
-        report = read_optional_json(path / "fit_report.json") or {}
-        with malformed(stats_file, "norm stats, or they disagree with tokenizer_config.json"):
-            tok = cls(config, layouts, stats, fit_report=report)
-        tensors = read_safetensors(codebooks_file, "pt")
-        with malformed(codebooks_file, "codebooks"):
-            tok.modules.load_state_dict(tensors, strict=True)
-        bpe_text = read_text(bpe_file)
-        # A truncated or overwritten file is named as JSON first, then as a BPE model.
-        read_json(bpe_file, text=bpe_text)
-        with malformed(bpe_file, "BPE model"):
-            tok.bpe = CodeBPE.from_str(bpe_text, tok.alphabet_size)
-        if tok.content_hash != cfg.get("content_hash"):
-            raise ValueError(f"{path}: content hash mismatch (files changed or corrupted since save)")
-        return tok.to(device)
 
 
 def _take_dims(x: torch.Tensor, dims: Sequence[int]) -> torch.Tensor:

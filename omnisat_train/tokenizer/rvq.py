@@ -67,7 +67,8 @@ def rvq_encode_np(x: np.ndarray, codebooks: np.ndarray, tol: float | None = None
     limit = None if tol is None else tol * tol * dim
     out = np.zeros((len(x), num_levels), dtype=np.int64)
     rows = block_rows(k)
-    r = np.ones((len(x), dim + 1), dtype=codebooks.dtype)  # the residual, with the constant-1 column of `table`
+    # The residual, with the constant-1 column of `table`.
+    r = np.ones((len(x), dim + 1), dtype=codebooks.dtype)
     r[:, :dim] = x
     active = np.arange(len(x))
     dist = np.empty((rows, k), dtype=codebooks.dtype)

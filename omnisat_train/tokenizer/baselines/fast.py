@@ -3,7 +3,9 @@
 As in the reference processor: per chunk the ``[T, D]`` coefficient matrix is flattened row-major (frequency-major:
 all DoFs at frequency 0, then frequency 1, ...), shifted by ``min_token`` (the smallest training coefficient) and
 BPE-coded with a vocabulary of ``vocab_size`` (1024 or 2048; the alphabet is the training integer range). Two
-deliberate differences, both from the reference's measured failure modes (``../shared/notes/peer-tokenizers.md``):
+deliberate differences, both against failure modes measured on the reference (its byte-level BPE has no
+``unk_token`` and silently drops byte symbols unseen in training, so a chunk beyond the fitted range encodes
+without error and decodes to the all-zero chunk; its decode returns the all-zero chunk on a wrong length):
 
 - BPE is a plain ``tokenizers`` ``models.BPE`` with one Unicode private-use character per integer symbol and no
   byte-level pre-tokenizer, so there are no UTF-8 byte splits, no regex word splits and nothing to drop silently;

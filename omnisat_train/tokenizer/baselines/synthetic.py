@@ -1,12 +1,13 @@
-"""The synthetic calibration set of ``../shared/notes/peer-tokenizers.md`` §4, where the reference FAST processor
-was measured (19.5 tokens per 30x7 chunk at scale 10 / vocab 2048, MAE 1.03e-2).
+"""A synthetic calibration set on which the reference FAST processor (``UniversalActionProcessor``, fit on the
+train chunks, evaluated on the test chunks; CPU, seed 0) measured 19.5 tokens per 30x7 chunk at scale 10 / vocab
+2048, MAE 1.03e-2 in normalized units.
 
-The note specifies: 500 episodes x 300 steps at 15 Hz; DoFs 0-5 each a sum of 3 low-frequency sinusoids plus drift
-plus noise of 1e-3; DoF 6 a 0/1 gripper with 1-3 switches, each a 3-step ramp; per-DoF 1st/99th percentiles of the
-train split mapped to [-1, 1] and clipped; chunks T=30 with stride 5 (22,000 train chunks from 400 episodes, 5,500
-test chunks from 100). It does not give the frequency / amplitude / drift distributions; the ones below were chosen
-so that FAST's *rounding* error (which does not depend on BPE) matches the note's MAE at every scale it lists
-(5 / 10 / 20 / 50 / 100: 1.85e-2 / 1.03e-2 / 6.1e-3 / 2.8e-3 / 1.7e-3), which pins the coefficient spectrum.
+The set: 500 episodes x 300 steps at 15 Hz; DoFs 0-5 each a sum of 3 low-frequency sinusoids plus drift plus noise
+of 1e-3; DoF 6 a 0/1 gripper with 1-3 switches, each a 3-step ramp; per-DoF 1st/99th percentiles of the train split
+mapped to [-1, 1] and clipped; chunks T=30 with stride 5 (22,000 train chunks from 400 episodes, 5,500 test chunks
+from 100). The measurement does not record the frequency / amplitude / drift distributions; the ones below were
+chosen so that FAST's *rounding* error (which does not depend on BPE) matches the reference's measured MAE at every
+scale (5 / 10 / 20 / 50 / 100: 1.85e-2 / 1.03e-2 / 6.1e-3 / 2.8e-3 / 1.7e-3), which pins the coefficient spectrum.
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ def synthetic_episodes(num_episodes: int = 500, seed: int = 0) -> list[np.ndarra
 
 
 def normalize_clipped(train: list[np.ndarray], episodes: list[np.ndarray]) -> list[np.ndarray]:
-    """The note's normalization: train 1st/99th percentiles -> [-1, 1], then clipped (as the reference run did)."""
+    """The calibration set's normalization: train 1st/99th percentiles -> [-1, 1], then clipped (as the reference
+    run did)."""
     steps = np.concatenate(train)
     q01, q99 = np.percentile(steps, [1, 99], axis=0)
     half = np.maximum((q99 - q01) / 2, 1e-6)
