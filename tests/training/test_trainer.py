@@ -99,6 +99,15 @@ def test_sigterm_then_resume_continues_exactly(smoke_dir, tmp_path, straight):
         trainer.train(smoke_cfg(smoke_dir, tmp_path))
 
 
+#: The shrunk smoke run's loss trace, measured before the trainer redesign (the old loop.py) and pinned: the
+#: restructured trainer must train exactly the same batches to exactly the same losses.
+PINNED_TRACE = [10.168268203735352, 9.996907234191895, 9.744646549224854, 9.56264877319336]
+
+
+def test_the_smoke_trace_is_pinned(straight):
+    assert straight.losses == pytest.approx(PINNED_TRACE, rel=1e-6, abs=0)
+
+
 def test_checkpoint_tree_loads_for_inference(straight):
     from transformers import Emu3ForCausalLM, PreTrainedTokenizerFast
 
