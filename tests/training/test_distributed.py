@@ -100,7 +100,7 @@ def _worker(mode: str, out: str, smoke: str, *overrides: str) -> None:
                 {k: v.contiguous() for k, v in grads.items()}, os.path.join(out, "grads_world2.safetensors")
             )
     elif mode.endswith("_trace"):  # the cpu_smoke recipe's batch shape: micro-batches of 4 rows of 640 tokens
-        from omnisat_train.training.config import get_config
+        from omnisat_train.training.registry import get_config
         from omnisat_train.training.trainer import Trainer
 
         recipe = get_config("cpu_smoke")
@@ -206,7 +206,7 @@ def test_two_rank_ddp_equals_one_rank_with_twice_the_micro_batch(smoke_dir, tmp_
         module = run.accelerator.unwrap_model(run.model)
         whole = run.collate(rows)
         plain = vla_loss(
-            module, whole, TargetCounts.from_batches([whole], len(run.embodiments)), run.loss_config
+            module, whole, TargetCounts.from_batches([whole], len(run.embodiments)), run.cfg.loss
         )
         plain.loss.backward()
         reference = {name: p.grad.detach().clone() for name, p in module.named_parameters()}
@@ -268,8 +268,8 @@ def test_zero3_trains_the_recipe_micro_batch_with_the_loss_trace_of_zero2(smoke_
     import torch
     from transformers import AutoTokenizer
 
-    from omnisat_train.training.config import get_config
     from omnisat_train.training.model import build_model
+    from omnisat_train.training.registry import get_config
 
     # Both runs start from one saved random model: built under ZeRO-3's zero.Init, the recipe's random model gets
     # other random draws than without it (same seed, different weights, 0.0024 apart in the step-1 loss).
