@@ -141,7 +141,3 @@ def train_step(
 
 def _is_deepspeed(accelerator: Any) -> bool:
     return str(accelerator.distributed_type).split(".")[-1] == "DEEPSPEED"
-
-
-def _is_deepspeed(accelerator: Any) -> bool:
-    return str(accelerator.distributed_type).split(".")[-1] == "DEEPSPEED"
