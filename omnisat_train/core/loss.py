@@ -183,15 +183,35 @@ def final_hidden_states(model: nn.Module, batch: PackedBatch) -> torch.Tensor:
     """``[B, L, H]`` output of the final norm, through the (possibly wrapped) model's own forward.
 
     Going through ``model(...)`` keeps DDP's and DeepSpeed's hooks in play; the head is skipped (``logits_to_keep=1``
-    computes one position) so no full-vocab logits are made here.
+    computes one position) so no full-vocab logits are made here. The final norm's output is taken with a forward
+    hook rather than ``output_hidden_states=True``: under accelerate's mixed precision every output tensor is cast
+    to fp32, and all L+1 hidden states would be (about 2 GB per 8k row for 14 layers of Emu3's width).
     """
     kwargs = batch.model_inputs()
-    kwargs.update(output_hidden_states=True, return_dict=True)
-    keep = _logits_to_keep_kwarg(type(_unwrap(model)))
+    kwargs["return_dict"] = True
+    inner = _unwrap(model)
+    keep = _logits_to_keep_kwarg(type(inner))
     if keep is not None:
         kwargs[keep] = 1
-    out = model(**kwargs)
-    return out.hidden_states[-1]
+    norm = _final_norm(inner)
+    if norm is None:  # a decoder without a final ``norm`` module: ask for the hidden states instead
+        return model(**kwargs, output_hidden_states=True).hidden_states[-1]
+    captured: list[torch.Tensor] = []
+    handle = norm.register_forward_hook(lambda module, args, output: captured.append(output))
+    try:
+        model(**kwargs)
+    finally:
+        handle.remove()
+    if len(captured) != 1:
+        raise RuntimeError(f"the final norm ran {len(captured)} times in one forward (expected once)")
+    return captured[0]
+
+
+def _final_norm(model: nn.Module) -> nn.Module | None:
+    get_decoder = getattr(model, "get_decoder", None)
+    decoder = get_decoder() if callable(get_decoder) else getattr(model, "model", None)
+    norm = getattr(decoder, "norm", None)
+    return norm if isinstance(norm, nn.Module) else None
 
 
 def _chunks_on_every_rank(n_chunks: int, device: torch.device, group: dist.ProcessGroup | None) -> int:
