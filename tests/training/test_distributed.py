@@ -303,3 +303,10 @@ def test_zero3_trains_the_recipe_micro_batch_with_the_loss_trace_of_zero2(smoke_
 
 if __name__ == "__main__":
     _worker(*sys.argv[1:])
+    # Tear the process group down before the interpreter does: a gloo group destroyed at exit while the peer is
+    # already gone can abort the process ("terminate called without an active exception", seen once in CI).
+    import torch.distributed as dist
+
+    if dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
