@@ -16,6 +16,8 @@ reports every non-zero status as 1 (143 after a SIGTERM) and gives a SIGTERM'd t
 import logging
 import sys
 
+import torch
+
 from omnisat_train.smoke.prepare import with_smoke_data
 from omnisat_train.training.launcher import report_exit_status
 from omnisat_train.training.preemption import PREEMPTED_EXIT_CODE
@@ -27,14 +29,17 @@ def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         cfg = parse_cli()
-        if (
-            cfg.data.build_smoke_data
-        ):  # the CPU smoke run: build (or reuse) its shards first; training only reads
+        # The CPU smoke run: build (or reuse) its shards first; the trainer only reads shards.
+        if cfg.data.build_smoke_data:
             cfg = with_smoke_data(cfg)
         result = train(cfg)
     except FileExistsError as e:  # the run directory holds or runs another run: say what to do, no traceback
         print(f"error: {e}", file=sys.stderr)
         return 2
+    finally:
+        # A gloo group left for the interpreter to destroy can abort a rank at exit once its peer is gone.
+        if torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
     return {"completed": 0, "preempted": PREEMPTED_EXIT_CODE}.get(result.status, 1)
 
 
