@@ -135,3 +135,14 @@ def launch_report(accelerator: Any) -> dict[str, Any]:
         "gradient_accumulation_steps": accelerator.gradient_accumulation_steps,
         "zero_stage": ds.zero_stage if ds is not None else None,
     }
+
+
+def any_rank(accelerator: Any, flag: bool) -> bool:
+    """True on every rank if ``flag`` is true on any (one tiny all-reduce with several processes), so all ranks
+    take the same branch before the next collective."""
+    if accelerator.num_processes == 1:
+        return flag
+    import torch
+
+    t = torch.tensor(float(flag), device=accelerator.device)
+    return bool(accelerator.reduce(t, reduction="sum").item() > 0)

@@ -7,8 +7,6 @@ import threading
 from collections.abc import Iterable
 from typing import Any
 
-import torch
-
 #: Exit status after a signal-triggered checkpoint (EX_TEMPFAIL): launch/slurm_emu3_8b.sh requeues on it.
 PREEMPTED_EXIT_CODE = 75
 
@@ -58,10 +56,11 @@ class PreemptionHandler:
 
     def should_stop(self, accelerator: Any = None) -> bool:
         """True if any rank got a signal (one tiny all-reduce when there are several ranks)."""
-        if accelerator is None or accelerator.num_processes == 1:
+        if accelerator is None:
             return self.requested
-        flag = torch.tensor(float(self.requested), device=accelerator.device)
-        return bool(accelerator.reduce(flag, reduction="sum").item() > 0)
+        from omnisat_train.training.distributed import any_rank
+
+        return any_rank(accelerator, self.requested)
 
     def __enter__(self) -> PreemptionHandler:
         return self.install()

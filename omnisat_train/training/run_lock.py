@@ -82,7 +82,6 @@ def _read_holder(fd: int) -> str:
 def lock_run_directory(run_dir: str | os.PathLike, accelerator: Any) -> RunLock:
     """The main process locks ``run_dir``; every rank raises :class:`RunDirectoryInUse` together if another run
     holds it (the others must not go on into a barrier rank 0 never reaches)."""
-    import torch
 
     lock, error = RunLock(run_dir), None
     if accelerator.is_main_process:
@@ -90,10 +89,8 @@ def lock_run_directory(run_dir: str | os.PathLike, accelerator: Any) -> RunLock:
             lock.acquire()
         except RunDirectoryInUse as e:
             error = e
-    failed = error is not None
-    if accelerator.num_processes > 1:
-        flag = torch.tensor(float(failed), device=accelerator.device)
-        failed = accelerator.reduce(flag, reduction="sum").item() > 0
-    if failed:
+    from omnisat_train.training.distributed import any_rank
+
+    if any_rank(accelerator, error is not None):
         raise error or RunDirectoryInUse(f"{run_dir} is in use by another run (see rank 0's error)")
     return lock
