@@ -24,7 +24,9 @@ def wheel_python(tmp_path_factory) -> Path:
     src.mkdir()
     for name in ("pyproject.toml", "README.md"):
         shutil.copy2(ROOT / name, src / name)
-    shutil.copytree(ROOT / "omnisat_train", src / "omnisat_train", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(
+        ROOT / "omnisat_train", src / "omnisat_train", ignore=shutil.ignore_patterns("__pycache__")
+    )
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", tmp, src],
                    check=True, cwd=tmp)  # fmt: skip
     wheel = next(tmp.glob("omnisat_train-*.whl"))
@@ -35,8 +37,8 @@ def wheel_python(tmp_path_factory) -> Path:
                                capture_output=True, text=True, check=True).stdout.strip())  # fmt: skip
     (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     uv = Path(sys.executable).parent / "uv"
-    installer = [str(uv), "pip", "install", "-p", str(py)] if uv.exists() else [sys.executable, "-m", "pip", "install",
-                                                                                 "--target", str(site)]  # fmt: skip
+    installer = ([str(uv), "pip", "install", "-p", str(py)] if uv.exists()  # into the new venv, scripts in its bin/
+                 else [sys.executable, "-m", "pip", "install", "--prefix", str(venv)])  # fmt: skip
     subprocess.run([*installer, "-q", "--no-deps", str(wheel)], check=True)
     where = subprocess.run([py, "-c", "import omnisat_train; print(omnisat_train.__file__)"], capture_output=True,
                            text=True, check=True, cwd=tmp).stdout.strip()  # fmt: skip
