@@ -38,7 +38,7 @@ def wheel_python(tmp_path_factory) -> Path:
     (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     uv = Path(sys.executable).parent / "uv"
     installer = ([str(uv), "pip", "install", "-p", str(py)] if uv.exists()  # into the new venv, scripts in its bin/
-                 else [sys.executable, "-m", "pip", "install", "--prefix", str(venv)])  # fmt: skip
+                 else [sys.executable, "-m", "pip", "install", "--ignore-installed", "--prefix", str(venv)])  # fmt: skip
     subprocess.run([*installer, "-q", "--no-deps", str(wheel)], check=True)
     where = subprocess.run([py, "-c", "import omnisat_train; print(omnisat_train.__file__)"], capture_output=True,
                            text=True, check=True, cwd=tmp).stdout.strip()  # fmt: skip
