@@ -19,7 +19,10 @@ LAYERS = {
     "data": 3,
     "training": 4,
     "smoke": 5,
-    "cli": 6,
+    "policy": 5,
+    "serving": 6,
+    "sim": 6,
+    "cli": 7,
 }
 MAX_LINES = 500
 
