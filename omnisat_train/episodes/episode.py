@@ -34,6 +34,9 @@ class Episode:
     """Optional ``[T, views, H, W, 3]`` uint8 RGB camera frames, aligned 1:1 with ``actions``."""
     timestamps: np.ndarray | None = None
     """Optional ``[T]`` float64 seconds since the episode start (recorded time; may be irregular)."""
+    state: np.ndarray | None = None
+    """Optional ``[T, S]`` float32 proprioceptive state (joint / end-effector / gripper readings) at each step,
+    observed before ``actions[t]`` is taken."""
     meta: dict[str, Any] = field(default_factory=dict)
     """Free-form json-able metadata: source file, task, units, conversions applied..."""
 
@@ -72,6 +75,14 @@ class Episode:
             if not np.isfinite(ts).all() or (np.diff(ts) <= 0).any():
                 raise ValueError(f"{where}: timestamps must be finite and strictly increasing")
             self.timestamps = ts
+        if self.state is not None:
+            st = np.asarray(self.state)
+            if st.ndim != 2 or st.shape[0] != a.shape[0] or not np.issubdtype(st.dtype, np.floating):
+                raise ValueError(f"{where}: state must be float [T={a.shape[0]}, S], got {st.dtype} {st.shape}")
+            if not np.isfinite(st).all():
+                t, d = np.argwhere(~np.isfinite(st))[0]
+                raise ValueError(f"{where}: non-finite state {st[t, d]} at step {t}, dim {d}")
+            self.state = np.ascontiguousarray(st, dtype=np.float32)
 
     def __len__(self) -> int:
         return self.actions.shape[0]
