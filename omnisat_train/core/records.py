@@ -38,6 +38,9 @@ class FrameTokens:
     """VQ grids, one ``[h, w]`` int32 array per camera view; an empty list for a frame without images."""
     action_ids: np.ndarray
     """``[k]`` int32 action-tokenizer ids (no start/end specials) of the chunk that starts at this frame."""
+    state_ids: np.ndarray | None = None
+    """Optional ``[m]`` int32 text-tokenizer ids of the frame's proprioceptive state
+    (:class:`~omnisat_train.core.state.StateQuantizer` text); context between the views and the packet."""
 
 
 @dataclass

@@ -140,8 +140,15 @@ class SampleBuilder:
     def frame(self, frame: FrameTokens) -> tuple[np.ndarray, np.ndarray]:
         """``(ids, types)`` of one keyframe: its views, then its action packet."""
         vis_ids, vis_types = self.layout.frame_tokens(frame.views)
+        st_ids, st_types = self._state(frame.state_ids)
         act_ids, act_types = self.packet(frame.action_ids)
-        return np.concatenate([vis_ids, act_ids]), np.concatenate([vis_types, act_types])
+        return np.concatenate([vis_ids, st_ids, act_ids]), np.concatenate([vis_types, st_types, act_types])
+
+    @staticmethod
+    def _state(state_ids: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The state's text ids (context, typed TEXT: never a loss target)."""
+        ids = np.zeros(0, np.int64) if state_ids is None else np.asarray(state_ids, np.int64).reshape(-1)
+        return ids, np.full(len(ids), TokenType.TEXT, dtype=np.int8)
 
     def _masks(self, ids: np.ndarray, types: np.ndarray, embodiment: str) -> tuple[np.ndarray, np.ndarray]:
         t = self.config.targets_for(embodiment)
@@ -219,15 +226,18 @@ class SampleBuilder:
         embodiment: str,
         views: Sequence[np.ndarray],
         history: Sequence[FrameTokens] = (),
+        state_ids: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Inference prompt: prefix, past frames with their packets, the current views, ``<|action start|>``.
+        """Inference prompt: prefix, past frames with their packets, the current views (and state text ids when the
+        model was trained with state), ``<|action start|>``.
 
         The model continues it with an action packet (:func:`omnisat_train.core.generation.predict_actions`).
         """
         pre_ids, _ = self.prefix(instruction_ids, embodiment)
         past = [self.frame(f)[0] for f in history]
         current, _ = self.layout.frame_tokens(views)
-        ids = np.concatenate([pre_ids, *past, current, [self.vocab.action_start_id]]).astype(np.int64)
+        state, _ = self._state(state_ids)
+        ids = np.concatenate([pre_ids, *past, current, state, [self.vocab.action_start_id]]).astype(np.int64)
         if len(ids) > self.config.max_length:
             raise ValueError(f"prompt of {len(ids)} tokens exceeds max_length={self.config.max_length}")
         return ids

@@ -73,6 +73,9 @@ class EmbodimentSpec:
     """Normalization stats json; computed (streaming) and written there when the file does not exist yet."""
     max_keyframes: int | None = None
     """Cap on keyframes per episode (long episodes are cut into several samples by the sample builder anyway)."""
+    state_bins: int = 0
+    """Feed each keyframe's proprioceptive state (the reader's ``Episode.state``) as text tokens with this many
+    bins per dimension (:class:`~omnisat_train.core.state.StateQuantizer`); 0: no state."""
 
     def __post_init__(self) -> None:
         if not self.name or not str(self.name).replace("_", "").replace("-", "").isalnum():
@@ -91,6 +94,10 @@ class EmbodimentSpec:
             raise ValueError(
                 f"EmbodimentSpec {self.name!r}: max_keyframes must be >= 1, got {self.max_keyframes}"
             )
+        if isinstance(self.state_bins, bool) or not isinstance(self.state_bins, int) or not (
+            self.state_bins == 0 or 2 <= self.state_bins <= 10_000
+        ):
+            raise ValueError(f"EmbodimentSpec {self.name!r}: state_bins must be 0 or in [2, 10000], got {self.state_bins!r}")
         object.__setattr__(self, "camera_views", tuple(self.camera_views))
         # Validate the conversions now, so a bad spec fails at load time, not hours into a run.
         if self.chunk_steps < 2:
@@ -140,6 +147,8 @@ class EmbodimentSpec:
             # Derived, recorded so a reader of the shards never has to redo the unit conversion.
             "chunk_steps": self.chunk_steps,
             "keyframe_stride_steps": self.keyframe_stride_steps,
+            # Only when on: specs without state keep the hashes (and shards) they had.
+            **({"state_bins": self.state_bins} if self.state_bins else {}),
         }
 
     @property
@@ -156,7 +165,7 @@ class EmbodimentSpec:
         d = dict(d)
         known = {
             "name", "source", "layout", "fps", "chunk_s", "keyframe_stride_s", "camera_views", "norm_stats",
-            "max_keyframes", "chunk_steps", "keyframe_stride_steps",
+            "max_keyframes", "chunk_steps", "keyframe_stride_steps", "state_bins",
         }  # fmt: skip
         unknown = set(d) - known
         if unknown:
@@ -190,6 +199,7 @@ class EmbodimentSpec:
             camera_views=tuple(d.get("camera_views") or ()),
             norm_stats=resolve(d.get("norm_stats")),
             max_keyframes=d.get("max_keyframes"),
+            state_bins=d.get("state_bins", 0),
         )
         # A spec read back from shard metadata carries the derived step counts: they must still agree.
         for key in ("chunk_steps", "keyframe_stride_steps"):

@@ -29,6 +29,7 @@ skipped and reported by id and reason, never dropped silently.
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
 import time
@@ -37,10 +38,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from tqdm.auto import tqdm
 
 from omnisat_train.atomic import atomic_write_json, stale_temp_files
+from omnisat_train.core.state import STATE_STATS_FILE, StateQuantizer
 from omnisat_train.data.embodiment import EmbodimentSpec
 from omnisat_train.data.shard_format import (
     CHECKSUM,
@@ -132,9 +135,25 @@ def _norm_stats(spec: EmbodimentSpec, episodes: Sequence[Episode | SkippedEpisod
     return stats
 
 
+def _state_stats(spec: EmbodimentSpec, episodes: Sequence[Episode | SkippedEpisode], root: Path,
+                 rank: int) -> StateQuantizer | None:  # fmt: skip
+    """The state bins' range, fitted on every good episode's state (deterministic: every rank gets the same);
+    written next to the shards as ``state_stats.json`` for training and serving."""
+    if not spec.state_bins:
+        return None
+    states = [ep.state for ep in episodes if isinstance(ep, Episode) and check_episode(ep, spec) is None]
+    if not states:
+        raise ValueError(f"embodiment {spec.name!r}: state_bins is set but no episode has a state")
+    quantizer = StateQuantizer.fit(np.concatenate(states), bins=spec.state_bins)
+    if rank == 0:
+        atomic_write_json(root / STATE_STATS_FILE, quantizer.to_dict())
+    return quantizer
+
+
 def _write_shard(
     spec: EmbodimentSpec, tok: Tokenizers, root: Path, s: int, part: Sequence[Episode | SkippedEpisode],
     episodes_per_shard: int, fingerprint: dict[str, str], *, vq_batch_size: int, store_actions: bool,
+    state: StateQuantizer | None = None,
 ) -> tuple[int, list[dict[str, str]]]:  # fmt: skip
     """Tokenize and write shard ``s`` (tar, then its journal entry); returns (episodes written, skipped)."""
     good, skipped = [], []
@@ -149,7 +168,8 @@ def _write_shard(
     for target in (f"{shard_name(s)}.tar", f"{shard_name(s)}.json"):
         for stale in stale_temp_files(root / target):
             stale.unlink(missing_ok=True)
-    records = tokenize_episodes(good, spec, tok, vq_batch_size=vq_batch_size, store_actions=store_actions)
+    records = tokenize_episodes(good, spec, tok, vq_batch_size=vq_batch_size, store_actions=store_actions,
+                                state=state)  # fmt: skip
     index_of = {e.episode_id: s * episodes_per_shard + i for i, e in enumerate(part)}
     entries = []
     if records:
@@ -208,7 +228,10 @@ def pretokenize_embodiment(
         raise ValueError(f"embodiment {spec.name!r}: episode ids are not unique")
 
     _norm_stats(spec, episodes, tok, root, rank)
+    state = _state_stats(spec, episodes, root, rank)
     fingerprint = tok.fingerprint(spec)
+    if state is not None:
+        fingerprint["state_stats"] = hashlib.sha256(json.dumps(state.to_dict()).encode()).hexdigest()[:16]
     result = PretokenizeResult(spec.name, root)
     mine = list(range(rank, _num_shards(len(episodes), episodes_per_shard), world_size))
     bar = tqdm(
@@ -236,7 +259,7 @@ def pretokenize_embodiment(
             bar.update(len(part))
             continue
         records, skipped = _write_shard(spec, tok, root, s, part, episodes_per_shard, shard_fp,
-                                        vq_batch_size=vq_batch_size, store_actions=store_actions)  # fmt: skip
+                                        vq_batch_size=vq_batch_size, store_actions=store_actions, state=state)  # fmt: skip
         result.shards_done.append(s)
         result.episodes_written += records
         result.episodes_skipped += len(skipped)

@@ -8,6 +8,8 @@ Members of one sample (webdataset groups them by the key before the first dot)::
     <key>.action_ids.npy     [sum of packet lengths] action-tokenizer ids, packets concatenated
     <key>.action_lengths.npy [frames] packet lengths
     <key>.actions.npy        [frames, T, D] float32 chunks in original units (optional)
+    <key>.state_ids.npy      [sum of state lengths] text ids of each frame's proprioceptive state (optional)
+    <key>.state_lengths.npy  [frames] state id counts (with state_ids.npy)
 
 Integer arrays are stored as int16 when every value fits (Emu3's 32768-entry codebook does: ids 0..32767) and as
 int32 otherwise; they are always read back as int32.
@@ -151,6 +153,13 @@ def encode_episode(ep: TokenizedEpisode, key: str) -> dict[str, Any]:
     sample["action_ids.npy"] = _npy_bytes(_compact_ids(np.concatenate(packets), f"{where} action ids"))
     sample["action_lengths.npy"] = _npy_bytes(np.array([len(p) for p in packets], dtype=np.int32))
     sample["instruction.npy"] = _npy_bytes(_compact_ids(ep.instruction_ids, f"{where} instruction ids"))
+    has_state = {f.state_ids is not None for f in ep.frames}
+    if has_state == {True}:
+        states = [np.asarray(f.state_ids).reshape(-1) for f in ep.frames]
+        sample["state_ids.npy"] = _npy_bytes(_compact_ids(np.concatenate(states), f"{where} state ids"))
+        sample["state_lengths.npy"] = _npy_bytes(np.array([len(x) for x in states], dtype=np.int32))
+    elif len(has_state) > 1:
+        raise ValueError(f"{where}: some frames have state ids and some do not")
     if ep.actions is not None:
         sample["actions.npy"] = _npy_bytes(np.asarray(ep.actions, dtype=np.float32))
     header = {
@@ -169,6 +178,7 @@ ID_LIMIT_FIELDS = {
     "vq.npy": "vq_codebook_size",
     "action_ids.npy": "action_vocab_size",
     "instruction.npy": "text_vocab_size",
+    "state_ids.npy": "text_vocab_size",
 }
 
 
@@ -240,6 +250,14 @@ def decode_episode(
     else:
         views = [[] for _ in range(n)]
     packets = np.split(ids.astype(np.int32), np.cumsum(lengths)[:-1])
+    states: list[np.ndarray | None] = [None] * n
+    if "state_ids.npy" in files:
+        st_len = _member_array(files, "state_lengths.npy").astype(np.int64)
+        st_ids = _member_array(files, "state_ids.npy")
+        _check_ids(st_ids, "state_ids.npy", limits.get("state_ids.npy"))
+        if len(st_len) != n or int(st_len.sum()) != len(st_ids) or (st_len.size and st_len.min() < 0):
+            raise ShardFormatError(f"episode {header['episode_id']!r}: state lengths do not match state_ids.npy")
+        states = list(np.split(st_ids.astype(np.int32), np.cumsum(st_len)[:-1]))
     actions = None
     if "actions.npy" in files:
         actions = np.array(_member_array(files, "actions.npy", integer=False), dtype=np.float32)
@@ -248,7 +266,7 @@ def decode_episode(
             episode_id=header["episode_id"],
             embodiment=header["embodiment"],
             instruction_ids=instruction.astype(np.int32),
-            frames=[FrameTokens(views=v, action_ids=p) for v, p in zip(views, packets)],
+            frames=[FrameTokens(views=v, action_ids=p, state_ids=st) for v, p, st in zip(views, packets, states)],
             actions=actions,
             meta=header["meta"],
         )

@@ -129,6 +129,8 @@ def check_episode(ep: Episode, spec: EmbodimentSpec) -> str | None:
                 # All-zero frames are padding for a view that was not recorded (Bridge's image_3).
                 if not ep.frames[t, v].any():
                     return f"missing frames: view {name!r} at step {t} is all-zero padding"
+    if spec.state_bins and ep.state is None:
+        return "missing state: the spec feeds proprioceptive state (state_bins) and the episode has none"
     return None
 
 

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from omnisat_train.core.records import CONTENT_HASH_KEY, FrameTokens, TokenizedEpisode
+from omnisat_train.core.state import StateQuantizer
 from omnisat_train.data.embodiment import EmbodimentSpec
 from omnisat_train.episodes.episode import Episode
 
@@ -128,8 +129,11 @@ def tokenize_episodes(
     *,
     vq_batch_size: int = 64,
     store_actions: bool = True,
+    state: StateQuantizer | None = None,
 ) -> list[TokenizedEpisode]:
-    """Good episodes of one embodiment -> :class:`TokenizedEpisode` records, every model call batched."""
+    """Good episodes of one embodiment -> :class:`TokenizedEpisode` records, every model call batched.
+
+    With ``state`` (required when ``spec.state_bins``) each keyframe carries its state as text ids."""
     if not episodes:
         return []
     starts = [spec.keyframe_starts(len(ep)) for ep in episodes]
@@ -161,13 +165,22 @@ def tokenize_episodes(
             grids.extend(np.asarray(g) for g in tok.frames.encode(images[i : i + vq_batch_size]))
     texts = [ep.instruction or "" for ep in episodes]
     text_ids = tok.text(texts, add_special_tokens=False)["input_ids"]
+    state_ids: list[list[int]] | None = None
+    if spec.state_bins:
+        if state is None:
+            raise ValueError(f"embodiment {spec.name!r} feeds state (state_bins) but no state quantizer was given")
+        state_texts = [state.text(ep.state[t]) for ep, st in zip(episodes, starts) for t in st]
+        state_ids = state_token_ids(tok.text, state_texts)
 
     out, c, g = [], 0, 0
     nv = len(spec.camera_views)
     for ep, st, instr in zip(episodes, starts, text_ids):
         frames = []
         for _ in st:
-            frames.append(FrameTokens(views=grids[g : g + nv], action_ids=np.asarray(ids[c], dtype=np.int32)))
+            frames.append(FrameTokens(
+                views=grids[g : g + nv], action_ids=np.asarray(ids[c], dtype=np.int32),
+                state_ids=None if state_ids is None else np.asarray(state_ids[c], dtype=np.int32),
+            ))  # fmt: skip
             c, g = c + 1, g + nv
         meta = {
             "fps": spec.fps,
@@ -185,6 +198,13 @@ def tokenize_episodes(
             )
         )
     return out
+
+
+def state_token_ids(text_tokenizer: Any, texts: Sequence[str]) -> list[list[int]]:
+    """Text ids of state strings (:meth:`StateQuantizer.text`), the one call pretokenization and serving share."""
+    if not texts:
+        return []
+    return [list(x) for x in text_tokenizer(list(texts), add_special_tokens=False)["input_ids"]]
 
 
 # --------------------------------------------------------------------------------------------- loading

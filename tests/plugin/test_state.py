@@ -1,0 +1,79 @@
+"""Proprioceptive state as text tokens: quantizer, sample layout, prompt, and the shard round trip."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from omnisat_train.core.records import TokenType
+from omnisat_train.core.sequence import SampleBuilder, SampleConfig
+from omnisat_train.core.state import StateQuantizer
+from omnisat_train.core.vision import ImageLayout
+from omnisat_train.core.vocab import add_action_tokens
+from omnisat_train.data.shard_format import decode_episode, encode_episode
+from omnisat_train.data.tokenization import state_token_ids
+
+from .conftest import CODEBOOK, tiny_emu3
+
+
+def test_quantizer_bins_clip_and_round_trip():
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(5000, 3)) * [1.0, 10.0, 0.0] + [0.0, 5.0, 2.0]  # last dim constant
+    q = StateQuantizer.fit(states, bins=64)
+    b = q.quantize(states)
+    assert b.min() == 0 and b.max() == 63 and b.dtype == np.int64
+    # Inside the robust range, the bin centre is within half a bin of the value.
+    width = (np.asarray(q.high) - np.asarray(q.low)) / 64
+    inside = (states > q.low) & (states < q.high)
+    err = np.abs(q.dequantize(b) - states)
+    assert (err[inside] <= (width / 2 + 1e-6)[None].repeat(len(states), 0)[inside]).all()
+    assert q.quantize(np.array([1e9, -1e9, 2.0])).tolist() == [63, 0, 32]  # clipped; constant dim in the middle
+    assert StateQuantizer.from_dict(q.to_dict()) == q
+    assert q.text([0.0, 5.0, 2.0]).count(" ") == 2
+
+
+def test_quantizer_refuses_bad_input():
+    q = StateQuantizer((0.0, 0.0), (1.0, 1.0), 8)
+    with pytest.raises(ValueError, match="expected 2"):
+        q.quantize(np.zeros(3))
+    with pytest.raises(ValueError, match="non-finite"):
+        q.quantize(np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="low < high"):
+        StateQuantizer((0.0,), (0.0,))
+    with pytest.raises(ValueError, match="format_version"):
+        StateQuantizer.from_dict({"low": [0], "high": [1], "bins": 4})
+
+
+def test_state_sits_between_views_and_packet_and_is_never_a_target(text_tokenizer, action_tokenizer,
+                                                                    bridge_episodes):  # fmt: skip
+    vocab = add_action_tokens(tiny_emu3(len(text_tokenizer)), action_tokenizer, text_tokenizer)
+    layout = ImageLayout.from_tokenizer(text_tokenizer, codebook_size=CODEBOOK)
+    builder = SampleBuilder(vocab, layout, SampleConfig(bos_id=text_tokenizer.bos_token_id))
+    ep = bridge_episodes[0]
+    q = StateQuantizer((-1.0, -1.0), (1.0, 1.0), 256)
+    texts = [q.text(np.array([0.1 * i, -0.2 * i])) for i in range(len(ep.frames))]
+    ids = state_token_ids(text_tokenizer, texts)
+    frames = [dataclasses.replace(f, state_ids=np.asarray(s, np.int32)) for f, s in zip(ep.frames, ids)]
+    ep_state = dataclasses.replace(ep, frames=frames)
+    (plain,) = builder.build(ep)
+    (s,) = builder.build(ep_state)
+    assert len(s) == len(plain) + sum(len(x) for x in ids)
+    # Just before every <|action start|> come that frame's state ids, typed as text, no target.
+    starts = np.flatnonzero(s.input_ids == vocab.action_start_id)
+    for k, start in enumerate(starts):
+        n = len(ids[k])
+        assert s.input_ids[start - n : start].tolist() == ids[k]
+        assert (s.token_type[start - n : start] == TokenType.TEXT).all()
+        assert not s.vis_target[start - n : start].any() and not s.act_target[start - n : start].any()
+    assert text_tokenizer.decode(ids[1]).replace(" ", "") == texts[1].replace(" ", "")
+    # The inference prompt is the training sample cut at the packet's start.
+    prompt = builder.prompt(ep.instruction_ids, "bridge", frames[1].views, history=frames[:1],
+                            state_ids=frames[1].state_ids)  # fmt: skip
+    np.testing.assert_array_equal(prompt, s.input_ids[: starts[1] + 1])
+    # Shards keep the state ids.
+    back = decode_episode({k: v for k, v in encode_episode(ep_state, "e0").items() if k != "__key__"})
+    assert [f.state_ids.tolist() for f in back.frames] == ids
+    assert all(f.state_ids is None for f in decode_episode(
+        {k: v for k, v in encode_episode(ep, "e0").items() if k != "__key__"}).frames)  # fmt: skip
