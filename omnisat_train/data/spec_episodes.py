@@ -99,11 +99,8 @@ def read_spec_episodes(spec: EmbodimentSpec) -> list[Episode | SkippedEpisode]:
     if src.format == "lerobot":
         from omnisat_train.episodes.lerobot import read_lerobot
 
-        if views:
-            raise ValueError(
-                f"embodiment {spec.name!r}: the LeRobot reader does not decode camera videos; set camera_views: []"
-            )
-        return list(read_lerobot(src.path, **opts, **common))
+        # camera_views name LeRobot camera features (e.g. observation.images.top); size them with image_size.
+        return list(read_lerobot(src.path, image_keys=views, **opts, **common))
     raise ValueError(
         f"embodiment {spec.name!r}: unknown source format {src.format!r} (npz, rlds, hdf5, lerobot)"
     )
