@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from omnisat_train.core.records import TokenizedEpisode
-from omnisat_train.data.mixing import Mixture, SourceIndex, load_mixture, vq_codebook_size
+from omnisat_train.data.mixing import Mixture, SourceIndex, load_mixture, source_shards, vq_codebook_size
 from omnisat_train.data.shard_format import ShardFormatError, read_journal
 from omnisat_train.data.shards import ShardSet
 from omnisat_train.tokenizer.registry import load_action_tokenizer
@@ -54,6 +54,12 @@ class RunData:
     """VQ codes per image token grid (the model's visual tokens): the size recorded with the shards."""
     norm_stats: dict[str, Path] = field(default_factory=dict)
     """Per embodiment, the dataset's ``norm_stats.json`` (copied into every checkpoint)."""
+    state_stats: dict[str, Path] = field(default_factory=dict)
+    """Per embodiment fed proprioceptive state, its shards' ``state_stats.json`` (the state bins; copied into every
+    checkpoint so that serving quantizes state as pretokenization did)."""
+    vqvae_path: Path | None = None
+    """The VQ model the shards' grids were made with, when given or found (:func:`locate_vqvae`): copied into
+    every checkpoint so that a policy encodes camera frames exactly as pretokenization did."""
 
 
 def prepare_data(
@@ -64,12 +70,14 @@ def prepare_data(
     action_tokenizer_path: str | Path | None = None,
     text_tokenizer_path: str | Path | None = None,
     codebook_size: int | None = None,
+    vqvae_path: str | Path | None = None,
 ) -> RunData:
     """Open the run's shards and tokenizers (read only: the smoke data is built before training, by
     :func:`omnisat_train.smoke.prepare.with_smoke_data`).
 
     ``action_tokenizer`` (an object) wins over ``action_tokenizer_path``; one of them is required (the tokenizer the
     shards were made with), and ``text_tokenizer_path`` too (an Emu3 checkpoint directory holds its tokenizer).
+    ``vqvae_path`` names the VQ model of the shards' images (default: found by :func:`locate_vqvae`).
     """
     from transformers import AutoTokenizer
 
@@ -95,16 +103,116 @@ def prepare_data(
             f"codebook_size={codebook_size}, but the shards hold codes of a {recorded}-code VQ model"
         )
     codebook = codebook_size or recorded or EMU3_CODEBOOK_SIZE
-    norm_stats = {}
+    norm_stats, state_stats = {}, {}
     for src in mix.sources:
         for p in sorted(Path(root).glob(src.shards)):
             stats = p.parent / "norm_stats.json"
             if stats.is_file():
                 norm_stats.setdefault(src.embodiment, stats)
+            if (p.parent / "state_stats.json").is_file():
+                state_stats.setdefault(src.embodiment, p.parent / "state_stats.json")
     return RunData(
         data_root=Path(root), mixture=mix, action_tokenizer=action_tokenizer,
         text_tokenizer=AutoTokenizer.from_pretrained(text_dir), codebook_size=codebook, norm_stats=norm_stats,
+        state_stats=state_stats,
+        vqvae_path=locate_vqvae(mix, root, vqvae_path),
     )  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------------- inference files
+
+#: Folders named so next to (or above) the shard root are where :func:`locate_vqvae` looks for the VQ model.
+VQVAE_DIR = "vqvae"
+#: How many levels above the shard root :func:`locate_vqvae` looks (the smoke build's other-tokenizer shards
+#: sit at ``<root>/tokenized/<hash>/shards``, its VQ model at ``<root>/vqvae``).
+_VQ_SEARCH_LEVELS = 3
+
+
+def recorded_vq_fingerprints(mixture: Mixture, data_root: str | Path) -> set[str]:
+    """The VQ fingerprints recorded with the mixture's shard sets that hold camera frames."""
+    found = set()
+    for src in mixture.sources:
+        for shard_set in source_shards(src, data_root)[1].values():
+            if shard_set.meta["spec"].get("camera_views"):
+                found.add(shard_set.meta["fingerprint"]["vq"])
+    return found
+
+
+def locate_vqvae(mixture: Mixture, data_root: str | Path, explicit: str | Path | None = None) -> Path | None:
+    """The directory of the VQ model the shards' grids were made with, identified by its fingerprint.
+
+    The shards record only the VQ model's fingerprint (weights + config + normalization), not its path; a policy
+    must encode camera frames with exactly that model, so the checkpoint carries a copy. ``explicit`` is checked
+    (a mismatch is an error); without it ``vqvae/`` folders at and above ``data_root`` are tried. None when no
+    shard set holds images, or when no candidate matches (logged: such a checkpoint cannot serve images).
+    """
+    wanted = recorded_vq_fingerprints(mixture, data_root)
+    if not wanted:
+        return None
+    if len(wanted) > 1:
+        log.warning("shard sets were made with %d different VQ models; checkpoints get none", len(wanted))
+        return None
+    root = Path(data_root).resolve()
+    candidates = [Path(explicit)] if explicit is not None else [
+        d / VQVAE_DIR for d in [root, *list(root.parents)[:_VQ_SEARCH_LEVELS]]
+    ]  # fmt: skip
+    for cand in candidates:
+        if (cand / "config.json").is_file() and _vq_dir_fingerprint(cand) in wanted:
+            return cand
+    if explicit is not None:
+        raise ValueError(f"vqvae_path={explicit}: not the VQ model the shards in {data_root} were made with")
+    log.warning("no VQ model matching the shards found at %s; checkpoints will not serve camera frames",
+                [str(c) for c in candidates])  # fmt: skip
+    return None
+
+
+def _vq_dir_fingerprint(path: Path) -> str:
+    from transformers import Emu3VQVAE
+
+    from omnisat_train.core.vision import VQImageEncoder
+    from omnisat_train.data.tokenization import vq_fingerprint
+
+    return vq_fingerprint(VQImageEncoder(Emu3VQVAE.from_pretrained(path).eval()))
+
+
+def policy_config(data: RunData, sources: Sequence[SourceIndex], sample_config: Any) -> dict[str, Any]:
+    """What a policy needs to rebuild the training prompt from a camera frame and an instruction
+    (``policy_config.json`` of every checkpoint): the sample config's prompt fields, the VQ model's
+    normalization and grid factor, and per embodiment its camera views, frame size, chunk horizon and action dim.
+
+    The frame size is the one the shards' grids were encoded at (pretokenization does not resize: a reader gives
+    one size per embodiment), read from each embodiment's first sample.
+    """
+    vq = None
+    if data.vqvae_path is not None:
+        cfg = json.loads((Path(data.vqvae_path) / "config.json").read_text())
+        vq = {"dir": VQVAE_DIR, "codebook_size": int(cfg["codebook_size"]),
+              "spatial_factor": 2 ** (len(cfg["channel_multiplier"]) - 1),
+              "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5],  # VQImageEncoder's, in the fingerprint
+              "fingerprint": sorted(recorded_vq_fingerprints(data.mixture, data.data_root))[0]}  # fmt: skip
+    embodiments: dict[str, Any] = {}
+    for src in sources:
+        emb = src.source.embodiment
+        if emb in embodiments:
+            continue
+        spec = ShardSet.open(src.readers[0].path.parent).meta["spec"]
+        views = list(spec.get("camera_views") or [])
+        size = None
+        if views and vq is not None:
+            h, w = np.asarray(src[0].frames[0].views[0]).shape
+            size = [int(h) * vq["spatial_factor"], int(w) * vq["spatial_factor"]]
+        embodiments[emb] = {"camera_views": views, "image_size": size, "horizon": int(spec["chunk_steps"]),
+                            "action_dim": int(spec["layout"]["dim"]), "fps": float(spec["fps"]), "state": None}  # fmt: skip
+    sc = sample_config
+    prompt = {"max_length": sc.max_length, "bos_id": sc.bos_id, "system_ids": list(sc.system_ids),
+              "embodiment_tag": sc.embodiment_tag, "max_frames": sc.max_frames}  # fmt: skip
+    return {
+        "format_version": 1,
+        "sample_config": prompt,
+        "codebook_size": data.codebook_size,
+        "vq": vq,
+        "embodiments": embodiments,
+    }
 
 
 # --------------------------------------------------------------------------------------------- held-back split

@@ -150,6 +150,7 @@ class Trainer:
         self.eval_episodes = rundata.load_episodes(full, self.held) if cfg.eval.every_steps else []
         self.image_layout = ImageLayout.from_tokenizer(d.text_tokenizer, d.codebook_size)
         self.sample_config = SampleConfig(max_length=cfg.data.seq_len, bos_id=d.text_tokenizer.bos_token_id,
+                                          max_frames=cfg.data.max_frames,
                                           targets=cfg.loss.sample_targets())  # fmt: skip
         self.collate = PackingCollator(
             cfg.data.seq_len, d.text_tokenizer.pad_token_id, attn_implementation=cfg.model.attn_implementation,
@@ -215,6 +216,10 @@ class Trainer:
             "action_tokenizer": lambda dest: self.action_tokenizer.save_pretrained(str(dest)),
             "text_tokenizer": lambda dest: d.text_tokenizer.save_pretrained(str(dest)),
             **{f"norm_stats/{emb}.json": Path(path) for emb, path in d.norm_stats.items()},
+            **{f"state_stats/{emb}.json": Path(path) for emb, path in d.state_stats.items()},
+            # The VQ model and the prompt's recipe: what a policy needs to tokenize a camera frame as training did.
+            **({rundata.VQVAE_DIR: Path(d.vqvae_path)} if d.vqvae_path is not None else {}),
+            "policy_config.json": rundata.policy_config(d, self._sources, self.sample_config),
         }
 
     def _compute_dtype(self) -> torch.dtype:
