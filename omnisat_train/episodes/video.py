@@ -101,24 +101,27 @@ def decode_frames(
         if lo > 0:
             # To the keyframe at or before ``lo``; the frames before ``lo`` are decoded and dropped below.
             container.seek(int(Fraction(lo) / base), stream=stream, backward=True, any_frame=False)
+        before = None  # the last frame before the window and the first after it: the nearest, for the error
         for frame in container.decode(stream):
             if frame.pts is None:
                 continue
             t = float(frame.pts * base)
             if t < lo:
+                before = (t, frame)
                 continue
-            if t > hi:
-                break
             times.append(t)
             images.append(frame.to_ndarray(format="rgb24"))
+            if t > hi:
+                break
+        if before is not None:
+            times.insert(0, before[0])
+            images.insert(0, before[1].to_ndarray(format="rgb24"))
     except av.FFmpegError as e:
         raise ValueError(f"{path}: decoding failed ({e})") from e
     finally:
         container.close()
     if not times:
-        raise ValueError(
-            f"{path}: no frame within {tolerance_s:.4g} s of {ts[0]:.4f}..{ts[-1]:.4f} s (outside the video?)"
-        )
+        raise ValueError(f"{path}: no decodable frame near {ts[0]:.4f}..{ts[-1]:.4f} s (empty video?)")
     t_arr = np.asarray(times)
     order = np.argsort(t_arr, kind="stable")  # decode order is presentation order after the decoder; be safe
     t_arr = t_arr[order]
@@ -190,6 +193,7 @@ class VideoEncoder:
         import av
 
         self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         if pix_fmt.startswith("yuv420") and (height % 2 or width % 2):
             raise ValueError(f"{self.path}: {pix_fmt} needs an even frame size, got {height}x{width}")
         try:
