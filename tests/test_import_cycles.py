@@ -65,7 +65,7 @@ def _cycle_from(start: str, graph: dict[str, set[str]]) -> list[str] | None:
 def test_the_graph_sees_lazy_and_relative_imports_and_finds_cycles():
     graph = _import_graph()
     assert "omnisat_train.tokenizer.fit" in graph["omnisat_train.tokenizer.omnisat"]  # relative, top level
-    assert "omnisat_train.episodes.npz" in graph["omnisat_train.cli"]  # inside a function
+    assert "omnisat_train.episodes.npz" in graph["omnisat_train.cli.dataset"]  # inside a function
     assert "omnisat_train.tokenizer.registry" in graph["omnisat_train.training.data"]
     assert _cycle_from("a", {"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle_from("a", {"a": {"b"}, "b": set()}) is None

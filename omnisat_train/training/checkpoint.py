@@ -175,6 +175,10 @@ def save_checkpoint(
                 "saved_at_unix": round(time.time(), 3),
             },
         )
+        from omnisat_train.training.model_card import write_checkpoint_card
+
+        write_checkpoint_card(pretrained, step=progress.step, run_config=run_config, run_dir=run_dir,
+                              action_tokenizer_hash=action_tokenizer_hash)  # README.md: the model card
     del state_dict
 
     # --- training_state/ ------------------------------------------------------------------------------------

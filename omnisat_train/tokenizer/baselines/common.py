@@ -318,6 +318,9 @@ class BaselineTokenizer:
             cfg = {**self._config_json(), "content_hash": self.content_hash}
             (tmp / CONFIG_FILE).write_text(json.dumps(cfg, indent=1))
             save_file({k: np.ascontiguousarray(v) for k, v in self.state.items()}, str(tmp / STATE_FILE))
+            from omnisat_train.tokenizer.model_card import write_tokenizer_card
+
+            write_tokenizer_card(self, tmp)  # README.md: the model card (descriptive, not hashed)
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike):

@@ -151,6 +151,9 @@ class PerEmbodimentTokenizer:
             (tmp / CONFIG_FILE).write_text(
                 json.dumps({**self._config_json(), "content_hash": self.content_hash})
             )
+            from omnisat_train.tokenizer.model_card import write_tokenizer_card
+
+            write_tokenizer_card(self, tmp)  # README.md: the model card (descriptive, not hashed)
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike) -> PerEmbodimentTokenizer:
