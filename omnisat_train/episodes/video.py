@@ -3,8 +3,10 @@
 Why PyAV (``av``): it is a self-contained wheel (it bundles its own ffmpeg: libx264, mpeg4, libsvtav1 encoders and
 every common decoder), it is what LeRobot used before torchcodec, and it needs nothing from torch. torchcodec,
 LeRobot's current default, has to match the installed torch build and a system ffmpeg of a supported version, which
-is a heavy and brittle install next to a pinned CUDA torch. Measured on this repo's 2-core CPU machine
-(``python -m benchmarks.lerobot_video``): see ``benchmarks/results/lerobot_video.md``.
+is a heavy and brittle install next to a pinned CUDA torch. PyAV is fast enough that decoding is not the cost of
+pretokenizing (the VQ model is): on a shared 2-core CPU, ~2-4k frames/s at 64x64 and ~200-1,100 frames/s at
+256x256 (h264, including the RGB conversion; AV1 via dav1d ~4-10k / ~4k), and ~4-25 ms to seek into a packed file
+and decode a 20-frame episode (``python -m benchmarks.lerobot_video``, ``benchmarks/results/lerobot_video.md``).
 
 Frame lookup is exact or an error: each requested timestamp gets the decoded frame whose presentation time is
 nearest, and a nearest frame farther than ``tolerance_s`` (default half a frame period) raises, naming the file and
@@ -17,9 +19,10 @@ Resizing (``size=(H, W)``, the VQ model's input) uses Pillow's bicubic filter, a
 
 Encoding round trip (``encode_video`` defaults: libx264, yuv444p, crf 0, i.e. lossless 4:4:4 h264), measured on
 real 64x64 Meta-World renders (corner camera, 200 frames): max abs pixel error 2 (RGB<->YUV rounding), mean 0.2,
-~2.1 KB/frame. LeRobot's default yuv420p halves the chroma resolution, which at 64x64 wrecks thin colored edges:
-max abs error 164 even at crf 0 (mean 2.7); crf 10 in yuv444p gives max 60, mean 1.6, ~0.9 KB/frame. yuv444p
-h264 decodes everywhere ffmpeg does (LeRobot, torchcodec, PyAV); browsers play only yuv420p.
+~2.1 KB/frame. yuv420p, the pixel format of LeRobot's default (libsvtav1, crf 30, g 2), halves the chroma
+resolution, which at 64x64 wrecks thin colored edges: max abs error ~164 even with lossless h264 (mean 2.7), ~164
+with LeRobot's AV1 settings (mean 3.7). yuv444p at crf 10 gives max ~60, mean 1.6, ~0.9 KB/frame. yuv444p h264
+decodes everywhere ffmpeg does (LeRobot, torchcodec, PyAV); browsers play only yuv420p.
 """
 
 from __future__ import annotations
@@ -206,6 +209,8 @@ class VideoEncoder:
         self._stream.codec_context.gop_size = int(gop)
         if crf is not None and codec in ("libx264", "libx265"):
             self._stream.options = {"crf": str(int(crf)), "preset": "medium"}
+        elif crf is not None and codec == "libsvtav1":
+            self._stream.options = {"crf": str(int(crf))}
         self.codec, self.pix_fmt, self.height, self.width = codec, pix_fmt, int(height), int(width)
         self.num_frames = 0
 

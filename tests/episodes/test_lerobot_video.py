@@ -237,8 +237,10 @@ def test_v2_one_video_per_episode(tmp_path):
     (root / "data/chunk-000").mkdir(parents=True)
     for e, d in enumerate(data):
         n = len(d["action"])
+        # LeRobot's encodings: h264 yuv420p, and for episode 1 AV1 (libsvtav1 yuv420p, encode_video_frames' default).
+        codec, crf = ("libsvtav1", 20) if e == 1 else ("libx264", 10)
         encode_video(root / info["video_path"].format(episode_chunk=0, video_key=CAM, episode_index=e),
-                     d[CAM], fps=FPS, pix_fmt="yuv420p", crf=10)  # fmt: skip
+                     d[CAM], fps=FPS, codec=codec, pix_fmt="yuv420p", crf=crf)  # fmt: skip
         papq.write_table(pa.table({
             "action": pa.FixedSizeListArray.from_arrays(pa.array(d["action"].reshape(-1)), 4),
             "timestamp": pa.array(np.arange(n, dtype=np.float32) / FPS),
