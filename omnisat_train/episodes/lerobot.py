@@ -10,14 +10,15 @@ Both carry ``episode_index`` and ``frame_index`` per row, which is all we need t
 Camera frames (``image_keys``: features of dtype ``video``, or ``image`` stored in the parquet as PNG/JPEG bytes)
 are decoded per episode with :mod:`omnisat_train.episodes.video`: row ``t`` gets the video frame shown at the row's
 ``timestamp`` (plus the episode's ``from_timestamp`` in v3.0), exactly or an error (see ``tolerance_s``). Like the
-other readers this returns a list of episodes with their frames; decode at the size the VQ model takes
+other readers, :func:`read_lerobot` returns a list of episodes with their frames; :func:`iter_lerobot` yields them
+one at a time, decoding each episode's frames as it is yielded. Decode at the size the VQ model takes
 (``image_size``) so a dataset's frames stay small in memory.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -176,7 +177,7 @@ def _camera_features(root: Path, features: dict, image_keys: Sequence[str]) -> d
     return out
 
 
-def read_lerobot(
+def iter_lerobot(
     root: str | Path,
     *,
     embodiment: str,
@@ -187,8 +188,10 @@ def read_lerobot(
     image_size: tuple[int, int] | Sequence[int] | None = None,
     tolerance_s: float | None = None,
     state_keys: Sequence[str] | None = None,
-) -> list[Episode]:
-    """Read every episode of a LeRobot dataset folder (fps from ``meta/info.json``, tasks as instructions).
+) -> Iterator[Episode]:
+    """Yield every episode of a LeRobot dataset folder in episode order (fps from ``meta/info.json``, tasks as
+    instructions). The parquet columns are read up front; camera frames are decoded one episode at a time, as the
+    episode is yielded, so a consumer that drops each episode holds one episode's frames at a time.
 
     Args:
         image_keys: camera features to load as ``Episode.frames`` views, in this order (e.g.
@@ -266,7 +269,6 @@ def read_lerobot(
                 "images": {k: [b[i] for i in rows] for k, b in blobs.items()},
             })  # fmt: skip
 
-    episodes = []
     bar = tqdm(
         sorted(per_episode), desc=f"lerobot {root.name}", unit="ep", disable=not image_keys, leave=False
     )
@@ -314,17 +316,35 @@ def read_lerobot(
                     f"{[v.shape[1:3] for v in views]}; pass image_size=(H, W)"
                 )
             frames = np.stack(views, axis=1)
-        episodes.append(
-            make_episode(
-                src,
-                actions=a,
-                fps=float(fps),
-                embodiment=embodiment,
-                layout=layout,
-                episode_id=f"{root.name}/episode_{e:06d}",
-                instruction=instruction,
-                frames=frames,
-                meta=meta,
-            )
+        yield make_episode(
+            src,
+            actions=a,
+            fps=float(fps),
+            embodiment=embodiment,
+            layout=layout,
+            episode_id=f"{root.name}/episode_{e:06d}",
+            instruction=instruction,
+            frames=frames,
+            meta=meta,
         )
-    return episodes
+
+
+def read_lerobot(
+    root: str | Path,
+    *,
+    embodiment: str,
+    layout: ActionLayout,
+    action_key: str = "action",
+    dims: list[int] | None = None,
+    image_keys: Sequence[str] | None = None,
+    image_size: tuple[int, int] | Sequence[int] | None = None,
+    tolerance_s: float | None = None,
+    state_keys: Sequence[str] | None = None,
+) -> list[Episode]:
+    """Every episode of a LeRobot dataset folder, as a list (the arguments are :func:`iter_lerobot`'s)."""
+    return list(
+        iter_lerobot(
+            root, embodiment=embodiment, layout=layout, action_key=action_key, dims=dims, image_keys=image_keys,
+            image_size=image_size, tolerance_s=tolerance_s, state_keys=state_keys,
+        )
+    )  # fmt: skip

@@ -15,7 +15,7 @@ import pytest
 
 from omnisat_train.data.embodiment import EmbodimentSpec
 from omnisat_train.data.spec_episodes import read_spec_episodes
-from omnisat_train.episodes.lerobot import read_lerobot
+from omnisat_train.episodes.lerobot import iter_lerobot, read_lerobot
 from omnisat_train.episodes.lerobot_write import DEFAULT_FEATURES, LeRobotWriter
 from omnisat_train.episodes.video import decode_frames, encode_video
 from omnisat_train.tokenizer.layout import ActionLayout
@@ -213,9 +213,16 @@ def test_image_features_stored_as_png(tmp_path):
             w.add_episode({CAM: d[CAM], "action": d["action"]}, task="t")
     assert not (root / "videos").exists()
     assert json.loads((root / "meta/info.json").read_text())["video_path"] is None
-    eps = read_lerobot(root, embodiment="s", layout=LAYOUT, image_keys=[CAM])
-    for ep, d in zip(eps, data):
+    eps = iter_lerobot(root, embodiment="s", layout=LAYOUT, image_keys=[CAM])
+    for ep, d in zip(eps, data, strict=True):
         np.testing.assert_array_equal(ep.frames[:, 0], d[CAM])  # PNG is lossless
+    # The image column is what HF datasets' Image() feature reads (struct<bytes, path>), as LeRobot loads it.
+    datasets = pytest.importorskip("datasets")
+    table = papq.read_table(root / "data/chunk-000/file-000.parquet", columns=[CAM])
+    assert (
+        table.schema.field(CAM).type
+        == datasets.Features({CAM: datasets.Image()}).arrow_schema.field(CAM).type
+    )
 
 
 # --- v2.x: one mp4 per episode and camera -------------------------------------------------------------------------
