@@ -261,7 +261,7 @@ class LeRobotWriter:
 
         for key in self.video_keys:
             pos, enc = self._video[key]
-            if enc is not None and enc.path.stat().st_size >= self.video_mb * _MB:
+            if enc is not None and enc.bytes_written >= self.video_mb * _MB:
                 enc.close()
                 pos, enc = _next(*pos, self.chunks_size), None
             if enc is None:

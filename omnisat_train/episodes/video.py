@@ -213,6 +213,8 @@ class VideoEncoder:
             self._stream.options = {"crf": str(int(crf))}
         self.codec, self.pix_fmt, self.height, self.width = codec, pix_fmt, int(height), int(width)
         self.num_frames = 0
+        #: Compressed bytes handed to the muxer so far (the encoder holds back a few frames until ``close``).
+        self.bytes_written = 0
 
     def write(self, frames: np.ndarray) -> None:
         """Append ``[N, H, W, 3]`` uint8 RGB frames."""
@@ -226,7 +228,9 @@ class VideoEncoder:
         for img in f:
             frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
             frame.pts = self.num_frames
-            self._container.mux(self._stream.encode(frame))
+            packets = self._stream.encode(frame)
+            self.bytes_written += sum(p.size for p in packets)
+            self._container.mux(packets)
             self.num_frames += 1
 
     def close(self) -> None:

@@ -337,3 +337,24 @@ def test_pretokenize_spec_reads_lerobot_camera_views(v3):
     eps = read_spec_episodes(spec)
     assert [e.frames.shape for e in eps] == [(n, 1, 32, 32, 3) for n in LENGTHS]
     assert np.abs(eps[2].frames[:, 0].astype(int) - data[2][CAM][:, :32, :32].astype(int)).max() <= CODEC_TOL
+
+
+def test_files_roll_over_to_new_files_and_chunks(tmp_path):
+    """Tiny size limits put each episode in its own data and video file, 2 files per chunk; reading is still exact."""
+    root = tmp_path / "rolled"
+    data = write_dataset(root, chunks_size=2, data_files_size_in_mb=1e-4, video_files_size_in_mb=1e-4)
+    files = sorted(
+        p.relative_to(root).as_posix() for p in root.rglob("*") if p.suffix in (".mp4", ".parquet")
+    )
+    assert [f for f in files if f.startswith(("data/", "videos/"))] == [
+        "data/chunk-000/file-000.parquet", "data/chunk-000/file-001.parquet", "data/chunk-001/file-000.parquet",
+        f"videos/{CAM}/chunk-000/file-000.mp4", f"videos/{CAM}/chunk-000/file-001.mp4",
+        f"videos/{CAM}/chunk-001/file-000.mp4",
+    ]  # fmt: skip
+    meta = papq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pydict()
+    assert meta[f"videos/{CAM}/from_timestamp"] == [0.0, 0.0, 0.0]
+    assert list(zip(meta["data/chunk_index"], meta["data/file_index"])) == [(0, 0), (0, 1), (1, 0)]
+    eps = read_lerobot(root, embodiment="s", layout=LAYOUT, image_keys=[CAM])
+    for ep, d in zip(eps, data, strict=True):
+        assert_frames_exact(ep.frames[:, 0], d[CAM])
+        np.testing.assert_array_equal(ep.actions, d["action"])
