@@ -99,22 +99,42 @@ def _check_features(features: Mapping[str, Mapping[str, Any]]) -> dict[str, dict
     return out
 
 
+def _image_stats(x: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-channel stats of uint8 frames in [0, 1], exact, from 256-bin histograms (np.quantile's "linear" rule);
+    a sort of every pixel would cost ~100x more at Meta-World sizes."""
+    hist = np.stack([np.bincount(x[..., c].ravel(), minlength=256) for c in range(3)]).astype(np.float64)
+    n = hist[0].sum()
+    levels = np.arange(256) / 255.0
+    mean = hist @ levels / n
+    var = np.maximum(hist @ levels**2 / n - mean**2, 0.0)
+    cum = np.cumsum(hist, axis=1)
+    nz = hist > 0
+
+    def kth(k: np.ndarray) -> np.ndarray:  # the k-th smallest value (0-based) of each channel
+        return np.array([np.searchsorted(cum[c], k[c], side="right") for c in range(3)]) / 255.0
+
+    stats = {
+        "min": np.argmax(nz, axis=1) / 255.0,
+        "max": (255 - np.argmax(nz[:, ::-1], axis=1)) / 255.0,
+        "mean": mean,
+        "std": np.sqrt(var),
+    }
+    for q in QUANTILES:
+        pos = np.full(3, q * (n - 1))
+        lo, frac = np.floor(pos), pos - np.floor(pos)
+        a, b = kth(lo), kth(np.minimum(lo + 1, n - 1))
+        stats[f"q{round(q * 100):02d}"] = a + frac * (b - a)
+    return {k: v.reshape(3, 1, 1) for k, v in stats.items()}
+
+
 def _episode_stats(x: np.ndarray, dtype: str) -> dict[str, np.ndarray]:
     """min / max / mean / std / count / quantiles of one episode's values (images per channel, in [0, 1])."""
     if dtype in ("video", "image"):
-        v = x.reshape(-1, 3).astype(np.float64) / 255.0
-        shape: tuple[int, ...] = (3, 1, 1)
+        stats = _image_stats(x)
     else:
         v = x.reshape(len(x), -1).astype(np.float64)
-        shape = (v.shape[1],)
-    stats = {
-        "min": v.min(axis=0),
-        "max": v.max(axis=0),
-        "mean": v.mean(axis=0),
-        "std": v.std(axis=0),
-    }
-    stats.update({f"q{round(q * 100):02d}": np.quantile(v, q, axis=0) for q in QUANTILES})
-    stats = {k: s.reshape(shape) for k, s in stats.items()}
+        stats = {"min": v.min(axis=0), "max": v.max(axis=0), "mean": v.mean(axis=0), "std": v.std(axis=0)}
+        stats.update({f"q{round(q * 100):02d}": np.quantile(v, q, axis=0) for q in QUANTILES})
     stats["count"] = np.array([len(x)])
     return stats
 

@@ -358,3 +358,22 @@ def test_files_roll_over_to_new_files_and_chunks(tmp_path):
     for ep, d in zip(eps, data, strict=True):
         assert_frames_exact(ep.frames[:, 0], d[CAM])
         np.testing.assert_array_equal(ep.actions, d["action"])
+
+
+def test_image_stats_from_histograms_match_numpy():
+    from omnisat_train.episodes.lerobot_write import QUANTILES, _episode_stats
+
+    rng = np.random.default_rng(0)
+    for x in (
+        rng.integers(0, 256, (7, 5, 6, 3), dtype=np.uint8),
+        solid_frames(0, 9),
+        np.full((2, 3, 3, 3), 7, np.uint8),
+    ):
+        got = _episode_stats(x, "video")
+        v = x.reshape(-1, 3).astype(np.float64) / 255
+        ref = {"min": v.min(0), "max": v.max(0), "mean": v.mean(0), "std": v.std(0)}
+        ref.update({f"q{round(q * 100):02d}": np.quantile(v, q, axis=0) for q in QUANTILES})
+        for k, r in ref.items():
+            assert got[k].shape == (3, 1, 1)
+            np.testing.assert_allclose(got[k].ravel(), r, atol=1e-12, err_msg=k)
+        assert got["count"].tolist() == [len(x)]
