@@ -67,7 +67,9 @@ def vq_fit_config(
     if spatial_factor < 2 or 2**levels != spatial_factor:
         raise ValueError(f"spatial_factor must be a power of two >= 2, got {spatial_factor}")
     if base_channels % 32 or base_channels <= 0:
-        raise ValueError(f"base_channels must be a positive multiple of 32 (GroupNorm groups), got {base_channels}")
+        raise ValueError(
+            f"base_channels must be a positive multiple of 32 (GroupNorm groups), got {base_channels}"
+        )
     multiplier = [1] * levels + [top_multiplier]
     return Emu3VQVAEConfig(
         codebook_size=codebook_size, embed_dim=embed_dim, latent_channels=embed_dim, double_latent=False,
@@ -162,11 +164,15 @@ def _decode(model: torch.nn.Module, quant: torch.Tensor) -> torch.Tensor:
     post = model.post_quant_conv(q)
     video = model.decoder(post.permute(0, 2, 1, 3, 4), q.permute(0, 2, 1, 3, 4))
     f = model.spatial_scale_factor
-    return video.reshape(b, t * model.config.temporal_downsample_factor, model.config.out_channels, h * f, w * f)
+    return video.reshape(
+        b, t * model.config.temporal_downsample_factor, model.config.out_channels, h * f, w * f
+    )
 
 
 @torch.no_grad()
-def _evaluate(model: torch.nn.Module, frames: np.ndarray, batch_size: int) -> tuple[np.ndarray, list[np.ndarray]]:
+def _evaluate(
+    model: torch.nn.Module, frames: np.ndarray, batch_size: int
+) -> tuple[np.ndarray, list[np.ndarray]]:
     """Per-frame MSE on ``[0, 1]`` pixels through the used path (``VQImageEncoder.encode`` -> ``decode``) + grids."""
     encoder = VQImageEncoder(model.eval(), batch_size=batch_size)
     errors, grids = [], []
@@ -184,7 +190,9 @@ def _evaluate(model: torch.nn.Module, frames: np.ndarray, batch_size: int) -> tu
 class _EMACodebook:
     """EMA codebook updates and dead-code restarts on ``model.quantize.embedding`` (Emu3 defines no VQ loss)."""
 
-    def __init__(self, weight: torch.Tensor, decay: float, dead_threshold: float, gen: torch.Generator) -> None:
+    def __init__(
+        self, weight: torch.Tensor, decay: float, dead_threshold: float, gen: torch.Generator
+    ) -> None:
         self.weight, self.decay, self.dead_threshold, self.gen = weight, decay, dead_threshold, gen
         k = weight.shape[0]
         self.cluster_size = torch.zeros(k)
@@ -331,7 +339,9 @@ def fit_vqvae(
     return report
 
 
-def _train(model, train, total, batch_size, lr, beta, ema_decay, dead_threshold, seed, progress, tqdm) -> tuple:
+def _train(
+    model, train, total, batch_size, lr, beta, ema_decay, dead_threshold, seed, progress, tqdm
+) -> tuple:
     """The optimization loop: Adam on the encoder/decoder (cosine decay), EMA on the codebook."""
     encoder = VQImageEncoder(model)
     weight = model.quantize.embedding.weight
@@ -375,7 +385,9 @@ def _train(model, train, total, batch_size, lr, beta, ema_decay, dead_threshold,
         sched.step()
         loss_value = float(loss.detach())
         # rec_loss is on [-1, 1] pixels: /4 puts it on the [0, 1] scale of the report's PSNR.
-        bar.set_postfix(loss=f"{loss_value:.4f}", psnr=f"{psnr(float(rec_loss.detach()) / 4):.1f}", refresh=False)
+        bar.set_postfix(
+            loss=f"{loss_value:.4f}", psnr=f"{psnr(float(rec_loss.detach()) / 4):.1f}", refresh=False
+        )
     bar.close()
     model.eval()
     return loss_value, ema.restarts
@@ -439,8 +451,12 @@ def load_fitted_vqvae(path: str | os.PathLike, *, device: str = "cpu"):
 # ------------------------------------------------------------------------------------------------------ CLI
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m omnisat_train.data.vq_fit --frames frames.npz --out DIR --epochs N``."""
-    p = argparse.ArgumentParser(prog="python -m omnisat_train.data.vq_fit", description=__doc__.split("\n")[0])
-    p.add_argument("--frames", required=True, type=Path, help="npz file with a 'frames' [N, H, W, 3] uint8 array")
+    p = argparse.ArgumentParser(
+        prog="python -m omnisat_train.data.vq_fit", description=__doc__.split("\n")[0]
+    )
+    p.add_argument(
+        "--frames", required=True, type=Path, help="npz file with a 'frames' [N, H, W, 3] uint8 array"
+    )
     p.add_argument("--out", required=True, type=Path, help="output folder (replaced atomically)")
     group = p.add_mutually_exclusive_group()
     group.add_argument("--epochs", type=float, default=None)
