@@ -67,6 +67,7 @@ def _embodiment(args: argparse.Namespace, tok_dir: Path) -> str:
 
 def _text_tokenizer(specs: dict[str, Any], out: Path, vqvae: Path | None) -> Path:
     """Train and save a small instruction tokenizer (with the VQ model's visual tokens) unless one is there."""
+    import dataclasses
     import json
 
     from omnisat_train.core.vision import EMU3_CODEBOOK_SIZE
@@ -76,7 +77,9 @@ def _text_tokenizer(specs: dict[str, Any], out: Path, vqvae: Path | None) -> Pat
     path = out / TEXT_TOKENIZER_DIR
     if (path / "tokenizer.json").is_file():
         return path
-    texts = [getattr(e, "instruction", None) for s in specs.values() for e in read_spec_episodes(s)]
+    # Instructions only: the spec without its camera views, so no video is decoded for this.
+    texts = [getattr(e, "instruction", None) for s in specs.values()
+             for e in read_spec_episodes(dataclasses.replace(s, camera_views=()))]  # fmt: skip
     texts = [t for t in texts if t] or list(specs)  # no instruction in the data: the names, so BPE has text
     # Without a VQ model training still lays out Emu3's visual token range (its 32768 codes).
     codebook = json.loads((vqvae / "config.json").read_text())["codebook_size"] if vqvae else EMU3_CODEBOOK_SIZE

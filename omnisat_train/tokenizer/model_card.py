@@ -12,6 +12,7 @@ Works on every kind by duck typing (OmniSAT: ``layouts`` / ``stats`` dicts and a
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from collections.abc import Mapping
@@ -138,8 +139,8 @@ def tokenizer_card(tok: Any, training_data: Mapping[str, Any] | None = None) -> 
         out.append("Not recorded (fit through the Python API; see the fit report).")
     out += ["", "## Metrics", "", *_metrics_lines(getattr(tok, "fit_report", None) or {})]
     config = getattr(tok, "config", None)
-    if config is not None and hasattr(config, "to_dict"):
-        out += ["", "## Config", "", "```json", json.dumps(config.to_dict(), indent=1), "```"]
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        out += ["", "## Config", "", "```json", json.dumps(dataclasses.asdict(config), indent=1, default=str), "```"]
     return "\n".join(out) + "\n"
 
 

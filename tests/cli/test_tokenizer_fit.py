@@ -1,0 +1,78 @@
+"""``omnisat-train tokenizer fit`` on a detected dataset path (npz, LeRobot), the model card it writes, and the
+clear errors (exit 2, one line) for a missing or undetectable path."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from omnisat_train.cli import main
+from omnisat_train.tokenizer.registry import load_action_tokenizer
+
+from .conftest import BRIDGE
+
+TINY = ["--preset", "tiny", "--steps", "2", "--batch-size", "64", "--chunk-len", "5"]
+
+
+def front_matter(card: str) -> dict:
+    assert card.startswith("---\n")
+    return yaml.safe_load(card.split("---\n")[1])
+
+
+def test_fit_omnisat_on_npz_writes_a_model_card_and_loads(tmp_path, capsys):
+    out = tmp_path / "tok"
+    assert main(["tokenizer", "fit", str(BRIDGE), "--embodiment", "robot", *TINY, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert f"wrote {out}" in printed and "next: omnisat-train pretokenize" in printed and str(BRIDGE) in printed
+    tok = load_action_tokenizer(out)
+    card = (out / "README.md").read_text()
+    meta = front_matter(card)
+    assert meta["library_name"] == "omnisat-train" and "action-tokenizer" in meta["tags"]
+    assert meta["omnisat_train"]["content_hash"] == tok.content_hash and meta["omnisat_train"]["embodiments"] == ["robot"]
+    # layout, normalization, training data, metrics
+    assert "| position | 0, 1, 2 |" in card and "| gripper | 6 |" in card
+    q01 = tok.stats["robot"].to_dict()["q01"][0]
+    assert f"| 0 | {q01:.4g} |" in card
+    assert f"- path: {BRIDGE}" in card and "- episodes: 25" in card and "- format: npz" in card
+    assert "| robot | val |" in card and "MAE original units" in card
+
+
+def test_fit_baseline_on_a_lerobot_dataset(lerobot_bridge, tmp_path):
+    out = tmp_path / "binning"
+    assert main(["tokenizer", "fit", str(lerobot_bridge), "--kind", "binning", "--embodiment", "robot",
+                 "--chunk-len", "5", "--out", str(out)]) == 0  # fmt: skip
+    tok = load_action_tokenizer(out)
+    assert tok.embodiments == ["robot"] or list(tok.embodiments) == ["robot"]
+    card = (out / "README.md").read_text()
+    assert front_matter(card)["omnisat_train"]["kind"] == "per_embodiment" and "- format: lerobot" in card
+    assert (out / "robot" / "README.md").is_file()  # the member directory carries its own card
+
+
+def test_the_older_npz_form_still_works(tmp_path):
+    out = tmp_path / "tok"
+    assert main(["tokenizer", "fit", "--npz", str(BRIDGE), "--kind", "binning", "--chunk-len", "5",
+                 "--out", str(out)]) == 0  # fmt: skip
+    assert json.loads((out / "tokenizer_config.json").read_text())["kind"] == "per_embodiment"
+
+
+@pytest.mark.parametrize(
+    ("path", "message"),
+    [("does/not/exist.npz", "no such file or directory"), (".", "not a dataset this tool can detect")],
+)
+def test_bad_dataset_paths_exit_2_with_one_line(tmp_path, path, message):
+    target = tmp_path / path if path != "." else tmp_path
+    run = subprocess.run([sys.executable, "-m", "omnisat_train.cli", "tokenizer", "fit", str(target), "--out",
+                          str(tmp_path / "o")], capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert run.returncode == 2 and message in run.stderr and "Traceback" not in run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1
+
+
+def test_unknown_file_type_is_refused(tmp_path, capsys):
+    bad = tmp_path / "actions.csv"
+    bad.write_text("1,2,3\n")
+    assert main(["tokenizer", "fit", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "unknown dataset file type" in capsys.readouterr().err
