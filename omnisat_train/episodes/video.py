@@ -3,10 +3,10 @@
 Why PyAV (``av``): it is a self-contained wheel (it bundles its own ffmpeg: libx264, mpeg4, libsvtav1 encoders and
 every common decoder), it is what LeRobot used before torchcodec, and it needs nothing from torch. torchcodec,
 LeRobot's current default, has to match the installed torch build and a system ffmpeg of a supported version, which
-is a heavy and brittle install next to a pinned CUDA torch. Decode speed, measured on a shared, heavily loaded 2-core CPU (load 8-12), lossless 4:4:4 h264 decodes at
-~1.3-4k frames/s at 64x64 and ~150-200 at 256x256, LeRobot's AV1 (dav1d) at ~8-10k / ~3.5k, and seeking into a
-packed file to decode a 20-frame episode takes 4-40 ms, RGB conversion included (``python -m
-benchmarks.lerobot_video``, ``benchmarks/results/lerobot_video.md``).
+is a heavy and brittle install next to a pinned CUDA torch. Decode speed, measured on a shared, heavily loaded
+2-core CPU (load 8-12): lossless 4:4:4 h264 decodes ~1.3-4k frames/s at 64x64 and ~150-200 at 256x256, LeRobot's
+AV1 (dav1d) at ~8-10k / ~3.5k, and seeking into a packed file to decode a 20-frame episode takes 4-40 ms, RGB
+conversion included (``python -m benchmarks.lerobot_video``, ``benchmarks/results/lerobot_video.md``).
 
 Frame lookup is exact or an error: each requested timestamp gets the decoded frame whose presentation time is
 nearest, and a nearest frame farther than ``tolerance_s`` (default half a frame period) raises, naming the file and
