@@ -202,7 +202,7 @@ def iter_lerobot(
         tolerance_s: how far the nearest video frame may be from a row's timestamp before it is an error (default
             half a frame period, ``0.5 / fps``).
         state_keys: float features (e.g. ``["observation.state"]``) concatenated per row into
-            ``meta["state"]``, a ``[T, S]`` float32 array (``meta["state_keys"]`` names them).
+            ``Episode.state``, a ``[T, S]`` float32 array (``meta["state_keys"]`` names them).
     """
     import pyarrow as pa
     import pyarrow.parquet as papq
@@ -296,8 +296,9 @@ def iter_lerobot(
             "episode_index": e,
             "codebase_version": info.get("codebase_version"),
         }
+        state = None
         if state_keys:
-            meta["state"] = np.concatenate([p["state"] for p in parts])[order]
+            state = np.concatenate([p["state"] for p in parts])[order]
             meta["state_keys"] = state_keys
         frames = None
         if image_keys:
@@ -325,6 +326,7 @@ def iter_lerobot(
             episode_id=f"{root.name}/episode_{e:06d}",
             instruction=instruction,
             frames=frames,
+            state=state,
             meta=meta,
         )
 

@@ -99,7 +99,7 @@ def test_v3_roundtrip_is_frame_exact_across_packed_episodes(v3):
         assert ep.frames.shape == (len(ep), 1, 64, 64, 3) and ep.fps == FPS
         assert_frames_exact(ep.frames[:, 0], d[CAM])
         np.testing.assert_array_equal(ep.actions, d["action"])
-        np.testing.assert_array_equal(ep.meta["state"], d["observation.state"])
+        np.testing.assert_array_equal(ep.state, d["observation.state"])
         assert ep.meta["state_keys"] == ["observation.state"]
     assert [e.instruction for e in eps] == ["reach goal 0", "reach goal 1", "reach goal 0"]
     # Episode boundaries in the one packed file: episode i's first frame is not episode i-1's last.
