@@ -41,6 +41,8 @@ class EmbodimentIO:
     """Control rate the chunk is meant to be played at."""
     state_dim: int | None = None
     """Length S of the proprioceptive state; None when the model has no state input."""
+    state_stats: str | None = None
+    """The state bins' json inside the checkpoint (``state_stats/<embodiment>.json``) when there is a state input."""
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -91,6 +93,7 @@ class PolicyConfig:
                     action_dim=int(e["action_dim"]),
                     fps=float(e["fps"]),
                     state_dim=None if e["state"] is None else int(e["state"]["dim"]),
+                    state_stats=None if e["state"] is None else str(e["state"]["stats"]),
                 )
                 for name, e in d["embodiments"].items()
             }

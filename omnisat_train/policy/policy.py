@@ -31,8 +31,10 @@ import torch
 
 from omnisat_train.core.generation import predict_actions
 from omnisat_train.core.sequence import SampleBuilder
+from omnisat_train.core.state import StateQuantizer
 from omnisat_train.core.vision import ImageLayout, VQImageEncoder
 from omnisat_train.core.vocab import ACTION_VOCAB_FILE, ActionVocab
+from omnisat_train.data.tokenization import state_token_ids
 from omnisat_train.policy.config import POLICY_CONFIG, EmbodimentIO, PolicyConfig, PolicyLoadError
 from omnisat_train.policy.observation import Observation, check_observation
 from omnisat_train.training.checkpoint import MANIFEST, PRETRAINED_MODEL, find_latest_checkpoint
@@ -71,12 +73,14 @@ def resolve_pretrained_dir(path: str | os.PathLike) -> Path:
     )
 
 
-def prompt_ids(builder: SampleBuilder, instruction_ids: np.ndarray, obs: Observation, grids: Sequence[np.ndarray]) -> np.ndarray:  # fmt: skip
-    """The one place an observation becomes a prompt. The state is refused earlier unless the checkpoint has a
-    state input; with state tokens in the sample layout this passes ``state=obs.state`` to ``builder.prompt``."""
-    if obs.state is not None:
-        raise ValueError("state: this build's sample layout has no state tokens")
-    return builder.prompt(instruction_ids, obs.embodiment, list(grids))
+def prompt_ids(
+    builder: SampleBuilder, instruction_ids: np.ndarray, obs: Observation, grids: Sequence[np.ndarray],
+    state_ids: Sequence[int] | None = None,
+) -> np.ndarray:
+    """The one place an observation becomes a prompt: prefix, the current views, the state's text ids (the
+    checkpoint's state bins, :class:`~omnisat_train.core.state.StateQuantizer`), ``<|action start|>``."""
+    ids = None if state_ids is None else np.asarray(state_ids, dtype=np.int64)
+    return builder.prompt(instruction_ids, obs.embodiment, list(grids), state_ids=ids)
 
 
 class Policy:
@@ -90,6 +94,12 @@ class Policy:
         self.text_tokenizer, self.frames, self.builder = text_tokenizer, frames, builder
         self.config, self.structured = config, structured
         self.manifest, self.path = manifest or {}, path
+        self.state_quantizers: dict[str, StateQuantizer] = {}
+        for name, io in config.embodiments.items():
+            if io.state_dim is not None:
+                if path is None:
+                    raise PolicyLoadError(f"embodiment {name!r} has a state input: load the policy from a checkpoint")
+                self.state_quantizers[name] = StateQuantizer.from_dict(read_json(path / io.state_stats))
 
     # ---- loading -----------------------------------------------------------------------------------------------
     @classmethod
@@ -194,9 +204,10 @@ class Policy:
             return []
         instr = self.text_tokenizer([o.instruction for o in checked], add_special_tokens=False)["input_ids"]
         grids = self._encode_frames(checked)
+        states = self._state_ids(checked)
         prompts = [
-            prompt_ids(self.builder, np.asarray(ids, dtype=np.int64), o, g)
-            for o, ids, g in zip(checked, instr, grids, strict=True)
+            prompt_ids(self.builder, np.asarray(ids, dtype=np.int64), o, g, st)
+            for o, ids, g, st in zip(checked, instr, grids, states, strict=True)
         ]
         groups: dict[tuple[str, int], list[int]] = {}
         for i, (o, p) in enumerate(zip(checked, prompts, strict=True)):
@@ -211,7 +222,15 @@ class Policy:
             for j, i in enumerate(idx):
                 results[i] = (pred.actions[j], bool(pred.valid[j]), len(pred.action_ids[j]), pred.repairs[j])
         latency = time.perf_counter() - t0
-        return [PolicyOutput(a.astype(np.float32), v, n, latency, r) for a, v, n, r in (results[i] for i in range(len(checked)))]  # fmt: skip
+        rows = (results[i] for i in range(len(checked)))
+        return [PolicyOutput(a.astype(np.float32), v, n, latency, r) for a, v, n, r in rows]
+
+    def _state_ids(self, checked: Sequence[Observation]) -> list[list[int] | None]:
+        """Per observation, its state's text ids (the same quantizer and text call as pretokenization)."""
+        texts = {i: self.state_quantizers[o.embodiment].text(o.state) for i, o in enumerate(checked)
+                 if o.state is not None}  # fmt: skip
+        ids = dict(zip(texts, state_token_ids(self.text_tokenizer, list(texts.values())), strict=True))
+        return [ids.get(i) for i in range(len(checked))]
 
     def _encode_frames(self, checked: Sequence[Observation]) -> list[list[np.ndarray]]:
         """Per observation, its views' VQ grids; one encode call for all frames of the batch (one size each)."""

@@ -45,7 +45,10 @@ class PolicyClient:
                          max_size=self.max_message_bytes, proxy=None)  # fmt: skip
         except InvalidStatus as e:
             body = e.response.body.decode(errors="replace").strip()
-            raise ConnectionError(f"policy server {self.uri} refused the connection: HTTP {e.response.status_code} {body}") from e  # fmt: skip
+            status = e.response.status_code
+            raise ConnectionError(
+                f"policy server {self.uri} refused the connection: HTTP {status} {body}"
+            ) from e
         except (OSError, TimeoutError, WebSocketException) as e:
             raise ConnectionError(
                 f"policy server {self.uri} is not reachable: {type(e).__name__}: {e}"

@@ -30,10 +30,19 @@ def serve(
     max_connections: int = 16,
     request_timeout_s: float = 60.0,
     max_batch: int = 8,
+    threads: int | None = None,
     on_ready: Callable[[int], None] | None = None,
 ) -> None:
     """Serve ``policy`` (or the checkpoint at that path, loaded with :meth:`Policy.from_pretrained`) until
-    SIGINT/SIGTERM. ``on_ready(port)`` is called once listening (default: print the ready line)."""
+    SIGINT/SIGTERM. ``on_ready(port)`` is called once listening (default: print the ready line).
+
+    ``threads`` sets torch's intra-op threads: a small model gains nothing from several, and on a busy CPU their
+    spin-waiting costs ~10x (the tiny smoke model: 0.5 s per chunk with 1 thread, 6-9 s with 2, on 2 loaded cores).
+    """
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
     if not isinstance(policy, Policy):
         policy = Policy.from_pretrained(policy, device=device, structured=structured)
     config = ServerConfig(host=host, port=port, max_connections=max_connections,
@@ -62,6 +71,9 @@ def build_parser(prog: str = "omnisat-train serve") -> argparse.ArgumentParser:
     p.add_argument(
         "--max-batch", type=int, default=8, help="requests run together in one micro-batch at most"
     )
+    p.add_argument(
+        "--threads", type=int, help="torch intra-op threads (default: torch's; 1 suits small models)"
+    )
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -70,6 +82,6 @@ def serve_main(argv: Sequence[str] | None = None, prog: str = "omnisat-train ser
     """Parse ``argv`` and serve until interrupted; returns the exit status."""
     a = build_parser(prog).parse_args(argv)
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    serve(a.checkpoint, a.host, a.port, device=a.device, structured=not a.unstructured,
+    serve(a.checkpoint, a.host, a.port, device=a.device, structured=not a.unstructured, threads=a.threads,
           max_connections=a.max_connections, request_timeout_s=a.timeout, max_batch=a.max_batch)  # fmt: skip
     return 0

@@ -35,7 +35,8 @@ def _check_dtype(dtype: np.dtype) -> np.dtype:
 def _encode(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         dtype = _check_dtype(obj.dtype)
-        return {ARRAY_KEY: True, "dtype": dtype.str, "shape": list(obj.shape), "data": np.ascontiguousarray(obj).tobytes()}  # fmt: skip
+        data = np.ascontiguousarray(obj).tobytes()
+        return {ARRAY_KEY: True, "dtype": dtype.str, "shape": list(obj.shape), "data": data}
     if isinstance(obj, np.generic):
         _check_dtype(obj.dtype)
         return obj.item()
@@ -56,7 +57,8 @@ def _decode(d: dict[Any, Any]) -> Any:
     if not isinstance(data, bytes) or any(s < 0 for s in shape):
         raise CodecError(f"malformed array: shape {list(shape)}, data of type {type(data).__name__}")
     if len(data) != math.prod(shape) * dtype.itemsize:
-        raise CodecError(f"array of {dtype} {list(shape)} needs {math.prod(shape) * dtype.itemsize} bytes, got {len(data)}")  # fmt: skip
+        need = math.prod(shape) * dtype.itemsize
+        raise CodecError(f"array of {dtype} {list(shape)} needs {need} bytes, got {len(data)}")
     return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
 
 

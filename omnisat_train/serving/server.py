@@ -126,10 +126,9 @@ class InferenceWorker:
         start = time.perf_counter()
         try:
             outs = self.policy.infer_batch([j.obs for j in jobs])
-        except Exception:
+        except Exception as e:
             if len(jobs) == 1:
-                log.exception("inference failed")
-                jobs[0].future.set_exception(RuntimeError("inference failed; see the server log"))
+                self._fail(jobs[0], e)
                 return
             for j in jobs:  # one bad request must not fail the others: run them one by one
                 self._run_one(j)
@@ -143,16 +142,24 @@ class InferenceWorker:
         start = time.perf_counter()
         try:
             out = self.policy.infer(job.obs)
-        except ValueError as e:
-            job.future.set_exception(e)
-            return
-        except Exception:
-            log.exception("inference failed")
-            job.future.set_exception(RuntimeError("inference failed; see the server log"))
+        except Exception as e:
+            self._fail(job, e)
             return
         timing = {"queue_ms": (start - job.queued_at) * 1e3, "infer_ms": (time.perf_counter() - start) * 1e3,
                   "batch_size": 1}  # fmt: skip
         job.future.set_result((out, timing))
+
+    @staticmethod
+    def _fail(job: _Job, error: Exception) -> None:
+        """A ``ValueError`` is the request's fault (e.g. a prompt longer than the model's context): its message goes
+        back. Anything else is the server's: logged with its traceback, the client gets a short note."""
+        if isinstance(error, ValueError):
+            job.future.set_exception(error)
+            return
+        log.error("inference failed", exc_info=error)
+        job.future.set_exception(
+            RuntimeError(f"inference failed ({type(error).__name__}); see the server log")
+        )
 
 
 class PolicyServer:
@@ -163,6 +170,7 @@ class PolicyServer:
         self.connections = 0
         self.served = 0
         self._metadata = packb(policy.metadata)
+        self._stop: Callable[[], object] | None = None
 
     # ---- HTTP before the handshake: health, and refusing clients beyond the limit ----------------------------
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
@@ -246,10 +254,10 @@ class PolicyServer:
                 max_size=cfg.max_message_bytes, ping_interval=20, ping_timeout=20,
             ) as server:  # fmt: skip
                 loop = asyncio.get_running_loop()
+                self._stop = lambda: loop.call_soon_threadsafe(server.close)
                 for sig in (signal.SIGINT, signal.SIGTERM):
-                    with contextlib.suppress(
-                        NotImplementedError, RuntimeError
-                    ):  # not main thread / not POSIX
+                    # Only the main thread may install signal handlers (a server in a thread is stopped by close()).
+                    with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                         loop.add_signal_handler(sig, server.close)
                 port = next(iter(server.sockets)).getsockname()[1]
                 log.info("serving %s on ws://%s:%d", self.policy.path, cfg.host, port)
@@ -261,3 +269,8 @@ class PolicyServer:
 
     def run(self, on_ready: Callable[[int], None] | None = None) -> None:
         asyncio.run(self.serve_forever(on_ready))
+
+    def close(self) -> None:
+        """Stop a server running in another thread (connections are closed, the worker finishes its batch)."""
+        if self._stop is not None:
+            self._stop()

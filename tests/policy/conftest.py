@@ -35,3 +35,15 @@ def train_tiny_run(base: Path) -> Path:
 @pytest.fixture(scope="session")
 def policy_run(tmp_path_factory) -> Path:
     return train_tiny_run(tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread():
+    """The tiny model gains nothing from intra-op threads, and on a busy 2-core machine their spin-waiting makes
+    generation ~10x slower; restored afterwards for the other test folders."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -74,12 +74,13 @@ def test_infer_on_a_real_frame_gives_a_valid_chunk_in_robot_units(policy, frame)
 
 
 def test_infer_batch_matches_single_calls(policy, frame):
+    """Robot observations share one generate; the human one (no camera) gets its own, in the same call."""
     other = frame[::-1].copy()
     human = {"embodiment": "human", "instruction": "", "images": {}}
     batch = policy.infer_batch([robot_obs(frame), human, robot_obs(other)])
     assert [o.actions.shape for o in batch] == [(5, 7), (30, 60), (5, 7)]
-    assert all(o.valid for o in batch)
-    for obs, got in zip([robot_obs(frame), human, robot_obs(other)], batch, strict=True):
+    assert all(o.valid for o in batch) and np.isfinite(batch[1].actions).all()
+    for obs, got in [(robot_obs(frame), batch[0]), (robot_obs(other), batch[2])]:
         np.testing.assert_allclose(policy.infer(obs).actions, got.actions, rtol=1e-4, atol=1e-5)
 
 

@@ -42,7 +42,7 @@ class Server:
 
 @pytest.fixture(scope="module")
 def server(policy_run):
-    cmd = [sys.executable, "-m", "omnisat_train.serving", str(policy_run), "--port", "0",
+    cmd = [sys.executable, "-m", "omnisat_train.serving", str(policy_run), "--port", "0", "--threads", "1",
            "--max-connections", str(MAX_CONNECTIONS), "--timeout", "30", "--log-level", "WARNING"]  # fmt: skip
     env = {**os.environ, "TOKENIZERS_PARALLELISM": "false", "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)

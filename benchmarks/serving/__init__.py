@@ -1,0 +1,1 @@
+"""Policy server latency and throughput (``python -m benchmarks.serving``)."""
