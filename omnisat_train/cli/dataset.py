@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 from omnisat_train.data.embodiment import EmbodimentSpec
 from omnisat_train.tokenizer.layout import ActionLayout
@@ -147,6 +148,17 @@ def recorded_fps(fmt: str, path: Path) -> float | None:
         with h5py.File(path, "r") as f:
             return _recorded_fps(dict(f["data"].attrs), path) if "data" in f else None
     return None  # RLDS stores no rate
+
+
+def reader_options(items: list[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` pairs; values are YAML scalars/lists (``dims=[0,1,2]``), ``*_path`` values made absolute."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise CLIError(f"--reader-option {item!r}: expected KEY=VALUE")
+        out[key] = str(Path(value).resolve()) if key.endswith("_path") else yaml.safe_load(value)
+    return out
 
 
 def dataset_spec(

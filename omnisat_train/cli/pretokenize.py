@@ -19,7 +19,7 @@ from typing import Any
 import yaml
 
 from omnisat_train.atomic import atomic_directory, atomic_write_text
-from omnisat_train.cli.dataset import CLIError, dataset_spec
+from omnisat_train.cli.dataset import CLIError, dataset_spec, reader_options
 
 SPECS_FILE = "embodiments.yaml"
 MIXTURE_FILE = "mixture.yaml"
@@ -129,7 +129,7 @@ def write_simple_case(args: argparse.Namespace) -> tuple[Path, Path]:
     name = _embodiment(args, args.tokenizer)
     spec = dataset_spec(args.dataset, embodiment=name, layout=args.layout, action_key=args.key, fps=args.fps,
                         chunk_len=args.chunk_len, camera_views=args.camera,
-                        options=_reader_options(args.reader_option))  # fmt: skip
+                        options=reader_options(args.reader_option))  # fmt: skip
     d = spec.to_dict()
     for derived in ("chunk_steps", "keyframe_stride_steps"):
         d.pop(derived)
@@ -160,17 +160,6 @@ def _vocab_rows(text_tokenizer: Path) -> int:
     from transformers import AutoTokenizer
 
     return -(-len(AutoTokenizer.from_pretrained(text_tokenizer)) // 128) * 128
-
-
-def _reader_options(items: list[str]) -> dict[str, Any]:
-    """``KEY=VALUE`` pairs; values are YAML scalars/lists (``dims=[0,1,2]``), ``*_path`` values made absolute."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise CLIError(f"--reader-option {item!r}: expected KEY=VALUE")
-        out[key] = str(Path(value).resolve()) if key.endswith("_path") else yaml.safe_load(value)
-    return out
 
 
 def run(args: argparse.Namespace) -> int:

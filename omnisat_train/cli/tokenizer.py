@@ -19,7 +19,14 @@ from typing import Any
 import numpy as np
 
 from omnisat_train.atomic import atomic_write_json
-from omnisat_train.cli.dataset import CLIError, chunk_episodes, dataset_spec, load_npz_episodes, read_dataset
+from omnisat_train.cli.dataset import (
+    CLIError,
+    chunk_episodes,
+    dataset_spec,
+    load_npz_episodes,
+    read_dataset,
+    reader_options,
+)
 from omnisat_train.smoke import DATA_DIR
 from omnisat_train.tokenizer.config import PRESETS, preset
 from omnisat_train.tokenizer.registry import (
@@ -44,6 +51,8 @@ def add_parser(sub: Any) -> None:
                    help="'single_arm' or 'position=0,1,2;rotation=3-5;gripper=6' (groups of action dims)")
     f.add_argument("--embodiment", default="default", help="embodiment name (the mixture and policy use it)")
     f.add_argument("--fps", type=float, help="control rate, when the dataset does not record it (RLDS)")
+    f.add_argument("--reader-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra episode-reader option (as for pretokenize), e.g. dims=[0,1,2,3,4,5,6]")
     f.add_argument("--preset", default="default", choices=sorted(PRESETS), help="OmniSAT config preset")
     f.add_argument("--steps", type=int, help="OmniSAT training steps")
     f.add_argument("--chunk-len", type=int, help="action steps per chunk (default: OmniSAT's preset / 30)")
@@ -98,7 +107,8 @@ def fit_dataset(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     if args.dataset and args.npz:
         raise CLIError("give the dataset either as DATASET or as --npz, not both")
     spec = dataset_spec(path, embodiment=args.embodiment, layout=args.layout, action_key=args.key, fps=args.fps,
-                        chunk_len=getattr(args, "chunk_len", None))  # fmt: skip
+                        chunk_len=getattr(args, "chunk_len", None),
+                        options=reader_options(getattr(args, "reader_option", [])))  # fmt: skip
     read = read_dataset(spec)
     episodes = [ep for ep in read if isinstance(ep, Episode)]
     skipped = [ep for ep in read if not isinstance(ep, Episode)]
@@ -155,13 +165,15 @@ def run_fit(args: argparse.Namespace) -> int:
     print_report(tok)
     print(f"wrote {args.out} (tokenizer_config.json, README.md model card; {data['episodes']} episodes of "
           f"{data['path']})")  # fmt: skip
-    nxt = ["omnisat-train", "pretokenize", data["path"], "--tokenizer", str(args.out), "--out", "SHARDS_DIR"]
-    if args.layout != "single_arm":
-        nxt += ["--layout", args.layout]
-    if args.key:
-        nxt += ["--key", args.key]
-    if args.fps:
-        nxt += ["--fps", str(args.fps)]
+    # The same dataset options again: pretokenize must read the actions exactly as the fit did.
+    nxt = ["omnisat-train", "pretokenize", str(args.dataset or args.npz), "--tokenizer", str(args.out), "--out",
+           "SHARDS_DIR"]  # fmt: skip
+    for flag, value, default in (("--layout", args.layout, "single_arm"), ("--key", args.key, None),
+                                 ("--fps", args.fps, None), ("--chunk-len", args.chunk_len, None)):  # fmt: skip
+        if value != default:
+            nxt += [flag, str(value)]
+    for option in args.reader_option:
+        nxt += ["--reader-option", option]
     print("next: " + shlex.join(nxt))
     return 0
 

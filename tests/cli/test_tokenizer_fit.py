@@ -7,7 +7,6 @@ import json
 import subprocess
 import sys
 
-import pytest
 import yaml
 
 from omnisat_train.cli import main
@@ -59,16 +58,17 @@ def test_the_older_npz_form_still_works(tmp_path):
     assert json.loads((out / "tokenizer_config.json").read_text())["kind"] == "per_embodiment"
 
 
-@pytest.mark.parametrize(
-    ("path", "message"),
-    [("does/not/exist.npz", "no such file or directory"), (".", "not a dataset this tool can detect")],
-)
-def test_bad_dataset_paths_exit_2_with_one_line(tmp_path, path, message):
-    target = tmp_path / path if path != "." else tmp_path
-    run = subprocess.run([sys.executable, "-m", "omnisat_train.cli", "tokenizer", "fit", str(target), "--out",
-                          str(tmp_path / "o")], capture_output=True, text=True, timeout=120)  # fmt: skip
-    assert run.returncode == 2 and message in run.stderr and "Traceback" not in run.stderr
-    assert len(run.stderr.strip().splitlines()) == 1
+def test_a_missing_path_exits_2_with_one_line(tmp_path):
+    """The console entry point as a user runs it: a one-line message on stderr, no traceback."""
+    run = subprocess.run([sys.executable, "-m", "omnisat_train.cli", "tokenizer", "fit", str(tmp_path / "no.npz"),
+                          "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert run.stderr.strip() == f"omnisat-train tokenizer: error: {tmp_path / 'no.npz'}: no such file or directory"
+
+
+def test_a_folder_that_is_no_dataset_is_refused(tmp_path, capsys):
+    assert main(["tokenizer", "fit", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert "not a dataset this tool can detect" in capsys.readouterr().err
 
 
 def test_unknown_file_type_is_refused(tmp_path, capsys):

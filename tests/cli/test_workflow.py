@@ -110,10 +110,17 @@ def test_eval_of_a_missing_checkpoint_is_one_line(tmp_path, capsys):
 
 
 def test_serve_hands_the_checkpoint_to_the_serving_module(checkpoint, monkeypatch):
+    """The arguments reach ``omnisat_train.serving.serve_main`` as given (the server itself is tested there)."""
     calls = []
     fake = types.ModuleType("omnisat_train.serving")
-    fake.serve = lambda path, **kw: calls.append((Path(path), kw))
+    fake.serve_main = lambda argv, prog: calls.append((list(argv), prog)) or 0
     monkeypatch.setitem(sys.modules, "omnisat_train.serving", fake)
-    monkeypatch.setattr("omnisat_train.serving", fake, raising=False)
-    assert main(["serve", str(checkpoint), "--port", "8765"]) == 0
-    assert calls == [(checkpoint, {"host": "127.0.0.1", "port": 8765})]
+    assert main(["serve", str(checkpoint), "--port", "8765", "--host", "0.0.0.0"]) == 0
+    assert calls == [([str(checkpoint), "--port", "8765", "--host", "0.0.0.0"], "omnisat-train serve")]
+
+
+def test_serve_of_a_missing_checkpoint_is_one_line(tmp_path, capsys):
+    pytest.importorskip("omnisat_train.serving")
+    assert main(["serve", str(tmp_path / "nope"), "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "omnisat-train serve: error:" in err and "Traceback" not in err
