@@ -12,8 +12,8 @@ plain ``save_pretrained`` folder (``load_tokenizers(..., vqvae=out_dir)`` loads 
 held-out reconstruction error against the random-init model of the same config and the mean training frame,
 codebook usage and perplexity, the file checksums and the VQ fingerprint (:func:`load_fitted_vqvae` checks both).
 
-Measured on Meta-World ``corner`` frames (64x64), see ``MEASUREMENT`` below; the default config
-(:func:`vq_fit_config`) was picked from it.
+Measured on Meta-World ``corner`` frames (64x64): see "Measurement" at the end of this docstring; the default
+config (:func:`vq_fit_config`) was picked from it.
 
 CLI: ``python -m omnisat_train.data.vq_fit --frames frames.npz --out DIR --epochs N`` (npz with ``frames``).
 """
@@ -40,9 +40,6 @@ from omnisat_train.core.vision import VQImageEncoder
 from omnisat_train.data.tokenization import vq_fingerprint
 
 REPORT = "vq_fit_report.json"
-
-#: Meta-World measurement behind the defaults (filled in from the run recorded in the module docstring).
-MEASUREMENT: dict[str, Any] = {}
 
 
 def vq_fit_config(

@@ -41,8 +41,8 @@ def fitted(frames, tmp_path_factory):
     out = tmp_path_factory.mktemp("vq") / "vqvae"
     config = vq_fit_config(codebook_size=128, spatial_factor=4)
     report = fit_vqvae(
-        frames, out, config=config, steps=4, batch_size=16, seed=0, val_fraction=0.2, max_eval_frames=48,
-        num_threads=2, progress=False,
+        frames, out, config=config, steps=3, batch_size=8, seed=0, val_fraction=0.1, max_eval_frames=16,
+        progress=False,
     )  # fmt: skip
     return out, report
 
@@ -51,7 +51,7 @@ def test_fit_beats_random_init_and_reports(fitted, frames):
     out, report = fitted
     assert report.val_mse < 0.5 * report.random_init_val_mse, report
     assert report.val_psnr > report.random_init_val_psnr + 3
-    assert report.steps == 4 and report.num_val == 40 and report.num_train == 160
+    assert report.steps == 3 and report.num_val == 20 and report.num_train == 180
     assert report.frame_shape == [32, 32, 3] and report.grid_shape == [8, 8]
     assert 0 < report.codebook_used <= 128 and 1 <= report.perplexity <= 128
     saved = json.loads((out / REPORT).read_text())
