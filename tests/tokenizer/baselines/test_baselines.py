@@ -174,6 +174,7 @@ def test_save_load_gives_identical_ids(fitted, panda, kind, tmp_path):
     assert back.content_hash == tok.content_hash and back.vocab_size == tok.vocab_size
     assert back.encode(test, clip=True) == tok.encode(test, clip=True)
     assert sorted(p.name for p in (tmp_path / "tok").iterdir()) == [
+        "README.md",  # the model card
         "state.safetensors",
         "tokenizer_config.json",
     ]
