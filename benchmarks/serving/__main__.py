@@ -146,7 +146,8 @@ def main() -> None:
                 proc.terminate()
                 proc.wait(timeout=60)
     report = {**info.metadata(), "requests_per_client": a.requests, "warmup_per_client": WARMUP,
-              "server_torch_threads": a.threads, "rows": rows,
+              "server_torch_threads": a.threads, "checkpoint": str(a.checkpoint) if a.checkpoint else "trained here",
+              "rows": rows,
               "model": "2-step cpu_smoke checkpoint (tiny Emu3 decoder, tiny VQ-VAE, smoke OmniSAT)",
               "request": "robot: one 64x64 Bridge frame + instruction -> [5, 7] chunk, structured decoding"}  # fmt: skip
     lines = [
@@ -155,7 +156,9 @@ def main() -> None:
         f"`python -m benchmarks.serving`, {info.timestamp}, {os.cpu_count()} CPUs, load at start "
         f"{info.load_average_start}. Each client: {WARMUP} warm-up + {a.requests} timed back-to-back requests "
         "(robot: one 64x64 Bridge frame + instruction -> a [5, 7] chunk, packet grammar on). Latency is the "
-        f"client's round trip; `batch` is the server's mean micro-batch size. Server: torch threads {a.threads}.",
+        f"client's round trip; `batch` is the server's mean micro-batch size. Server: torch threads {a.threads}. "
+        "The machine is shared with other work: its load average (start and end in the json) moves every number, "
+        "so compare rows of one run; with one client both servers run the same path (batches of 1).",
         "",
         "| server max_batch | clients | p50 ms | p99 ms | requests/s | batch | invalid |",
         "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
