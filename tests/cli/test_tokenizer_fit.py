@@ -6,7 +6,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
+import pytest
 import yaml
 
 from omnisat_train.cli import main
@@ -76,3 +78,28 @@ def test_unknown_file_type_is_refused(tmp_path, capsys):
     bad.write_text("1,2,3\n")
     assert main(["tokenizer", "fit", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "unknown dataset file type" in capsys.readouterr().err
+
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+RLDS = DATA / "bridge_widowx_octo_debug" / "originals" / "bridge_dataset-train.tfrecord-00000-of-00001"
+HDF5 = DATA / "robomimic_bridge" / "bridge_robomimic.hdf5"
+
+
+@pytest.mark.parametrize(("path", "fmt", "extra", "episodes"), [
+    (RLDS, "rlds", ["--fps", "5"], 2),      # RLDS stores no rate: given
+    (RLDS.parent, "rlds", ["--fps", "5"], 2),  # a folder of shards
+    (HDF5, "hdf5", [], 3),                   # robomimic records its control rate
+])  # fmt: skip
+def test_fit_detects_rlds_and_robomimic(tmp_path, path, fmt, extra, episodes):
+    from omnisat_train.cli.dataset import detect_format
+
+    assert detect_format(path) == fmt
+    out = tmp_path / "tok"
+    assert main(["tokenizer", "fit", str(path), "--kind", "binning", "--chunk-len", "5", *extra, "--out", str(out)]) == 0
+    card = (out / "README.md").read_text()
+    assert f"- format: {fmt}" in card and f"- episodes: {episodes}" in card
+
+
+def test_rlds_without_a_rate_asks_for_fps(tmp_path, capsys):
+    assert main(["tokenizer", "fit", str(RLDS), "--out", str(tmp_path / "o")]) == 2
+    assert "records no control rate; pass --fps" in capsys.readouterr().err
