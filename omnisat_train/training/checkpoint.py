@@ -69,7 +69,7 @@ RUN_CONFIG = "train_config.json"
 _STEP_DIR = re.compile(r"^\d{6,}$")
 _DS_TAG = "state"
 _RESERVED = {"config.json", "generation_config.json", "model.safetensors", "model.safetensors.index.json",
-             MANIFEST, RUN_CONFIG}  # fmt: skip
+             MANIFEST, RUN_CONFIG, "README.md"}  # fmt: skip  (README.md: the model card save_checkpoint writes)
 
 
 @dataclass
