@@ -68,8 +68,9 @@ RUN_CONFIG = "train_config.json"
 
 _STEP_DIR = re.compile(r"^\d{6,}$")
 _DS_TAG = "state"
+# Names save_checkpoint writes itself (README.md: the model card), never an extra file.
 _RESERVED = {"config.json", "generation_config.json", "model.safetensors", "model.safetensors.index.json",
-             MANIFEST, RUN_CONFIG, "README.md"}  # fmt: skip  (README.md: the model card save_checkpoint writes)
+             MANIFEST, RUN_CONFIG, "README.md"}  # fmt: skip
 
 
 @dataclass
