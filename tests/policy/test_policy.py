@@ -138,3 +138,18 @@ def test_incomplete_or_mismatched_checkpoints_are_refused(policy_run, tmp_path):
     (old / "policy_config.json").unlink()
     with pytest.raises(PolicyLoadError, match=r"policy_config\.json not found"):
         Policy.from_pretrained(old)
+
+
+def test_the_trainer_finds_the_shards_vq_model_by_fingerprint(policy_run, tmp_path):
+    from omnisat_train.data.mixing import load_mixture
+    from omnisat_train.training.data import locate_vqvae
+
+    smoke = policy_run.parents[1] / "omnisat_smoke"
+    mix = load_mixture("cpu_smoke")
+    assert locate_vqvae(mix, smoke / "shards") == (smoke / "vqvae").resolve()
+    with pytest.raises(ValueError, match="not the VQ model the shards"):
+        locate_vqvae(mix, smoke / "shards", explicit=smoke / "text_tokenizer")
+    # Shards moved away from their VQ model: found nowhere, so checkpoints carry none (and a policy refuses).
+    moved = tmp_path / "a" / "b" / "c" / "d" / "shards"
+    shutil.copytree(smoke / "shards", moved)
+    assert locate_vqvae(mix, moved) is None
