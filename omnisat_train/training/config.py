@@ -113,9 +113,13 @@ class DataConfig:
     (CPU smoke, CI): the recipe does it with :func:`omnisat_train.smoke.prepare.with_smoke_data`."""
     num_workers: int = 4
     """DataLoader worker processes per rank."""
+    max_frames: int | None = None
+    """Keyframes per sample at most (None: as many as fit ``seq_len``). 1 trains a policy that sees only the
+    current frame, which is what the inference prompt of :class:`~omnisat_train.policy.Policy` holds."""
 
     def __post_init__(self) -> None:
         _check(self.seq_len >= 16, f"data.seq_len must be >= 16, got {self.seq_len}")
+        _check(self.max_frames is None or self.max_frames >= 1, "data.max_frames must be >= 1 or None")
         _check(self.num_workers >= 0, "data.num_workers must be >= 0")
 
 

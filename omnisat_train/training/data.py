@@ -102,7 +102,9 @@ def prepare_data(
         raise ValueError(
             f"codebook_size={codebook_size}, but the shards hold codes of a {recorded}-code VQ model"
         )
-    codebook = codebook_size or recorded or EMU3_CODEBOOK_SIZE
+    text_tokenizer = AutoTokenizer.from_pretrained(text_dir)
+    # Without images in any set: the text tokenizer's own visual tokens (Emu3's 32,768, or a small test vocab's).
+    codebook = codebook_size or recorded or _visual_token_count(text_tokenizer) or EMU3_CODEBOOK_SIZE
     norm_stats, state_stats = {}, {}
     for src in mix.sources:
         for p in sorted(Path(root).glob(src.shards)):
@@ -113,7 +115,7 @@ def prepare_data(
                 state_stats.setdefault(src.embodiment, p.parent / "state_stats.json")
     return RunData(
         data_root=Path(root), mixture=mix, action_tokenizer=action_tokenizer,
-        text_tokenizer=AutoTokenizer.from_pretrained(text_dir), codebook_size=codebook, norm_stats=norm_stats,
+        text_tokenizer=text_tokenizer, codebook_size=codebook, norm_stats=norm_stats,
         state_stats=state_stats,
         vqvae_path=locate_vqvae(mix, root, vqvae_path),
     )  # fmt: skip
@@ -175,6 +177,21 @@ def _vq_dir_fingerprint(path: Path) -> str:
     return vq_fingerprint(VQImageEncoder(Emu3VQVAE.from_pretrained(path).eval()))
 
 
+def _visual_token_count(text_tokenizer: Any) -> int:
+    from omnisat_train.core.vision import VISUAL_TOKEN
+
+    prefix = VISUAL_TOKEN.split("{")[0]
+    return sum(1 for t in text_tokenizer.get_vocab() if t.startswith(prefix))
+
+
+def _state_input(data: RunData, embodiment: str) -> dict[str, Any] | None:
+    """The embodiment's state input in ``policy_config.json``: its width and the bins' json in the checkpoint."""
+    path = data.state_stats.get(embodiment)
+    if path is None:
+        return None
+    return {"dim": len(json.loads(Path(path).read_text())["low"]), "stats": f"state_stats/{embodiment}.json"}
+
+
 def policy_config(data: RunData, sources: Sequence[SourceIndex], sample_config: Any) -> dict[str, Any]:
     """What a policy needs to rebuild the training prompt from a camera frame and an instruction
     (``policy_config.json`` of every checkpoint): the sample config's prompt fields, the VQ model's
@@ -202,7 +219,7 @@ def policy_config(data: RunData, sources: Sequence[SourceIndex], sample_config: 
             h, w = np.asarray(src[0].frames[0].views[0]).shape
             size = [int(h) * vq["spatial_factor"], int(w) * vq["spatial_factor"]]
         embodiments[emb] = {"camera_views": views, "image_size": size, "horizon": int(spec["chunk_steps"]),
-                            "action_dim": int(spec["layout"]["dim"]), "fps": float(spec["fps"]), "state": None}  # fmt: skip
+                            "action_dim": int(spec["layout"]["dim"]), "fps": float(spec["fps"]), "state": _state_input(data, emb)}  # fmt: skip
     sc = sample_config
     prompt = {"max_length": sc.max_length, "bos_id": sc.bos_id, "system_ids": list(sc.system_ids),
               "embodiment_tag": sc.embodiment_tag, "max_frames": sc.max_frames}  # fmt: skip

@@ -89,6 +89,31 @@ _register(
 
 _register(
     RecipeConfig(
+        name="metaworld_cpu",
+        # Closed-loop Meta-World policies on CPU (benchmarks/closed_loop): a ~3 M-parameter random Emu3 that sees
+        # the current frame (+ state) and emits one chunk; shards come from omnisat_train.sim.pipeline.
+        model=ModelConfig(
+            vocab_size=2048,
+            hidden_size=256,
+            intermediate_size=768,
+            num_hidden_layers=4,
+            num_attention_heads=4,
+            num_key_value_heads=2,
+            max_position_embeddings=1024,
+            dtype="float32",
+        ),
+        data=DataConfig(mixture="runs/metaworld/shards/omnisat/mixture.yaml",
+                        shard_dir="runs/metaworld/shards/omnisat", seq_len=1024, num_workers=0, max_frames=1),
+        train=TrainConfig(lr=1e-3, global_batch_size=4, micro_batch_size=4, mixed_precision="no", max_steps=1500,
+                          warmup_steps=50, seed=0),
+        eval=EvalConfig(every_steps=0, holdout_episodes=4),
+        checkpoint=CheckpointConfig(every_steps=500, keep_last=4),
+        logging=LoggingConfig(every_steps=25),
+    )
+)
+
+_register(
+    RecipeConfig(
         name="emu3_8b",
         # The paper's fine-tune: AdamW 5e-5, 256 rows per step, cosine with one warmup epoch, 10 epochs,
         # λ_vis 0.3, robot:human 4:1. Launch with launch/accelerate_8gpu_zero2.yaml (or zero3 / multinode).

@@ -150,6 +150,7 @@ class Trainer:
         self.eval_episodes = rundata.load_episodes(full, self.held) if cfg.eval.every_steps else []
         self.image_layout = ImageLayout.from_tokenizer(d.text_tokenizer, d.codebook_size)
         self.sample_config = SampleConfig(max_length=cfg.data.seq_len, bos_id=d.text_tokenizer.bos_token_id,
+                                          max_frames=cfg.data.max_frames,
                                           targets=cfg.loss.sample_targets())  # fmt: skip
         self.collate = PackingCollator(
             cfg.data.seq_len, d.text_tokenizer.pad_token_id, attn_implementation=cfg.model.attn_implementation,

@@ -1,0 +1,86 @@
+"""One benchmark cell: build the data for a tokenizer, train for a budget, evaluate checkpoints in closed loop."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class CellResult:
+    tokenizer: str
+    seed: int
+    steps: list[int] = field(default_factory=list)
+    """Checkpoint steps evaluated."""
+    train_seconds: list[float] = field(default_factory=list)
+    """Training wall-clock (step time only) at each evaluated checkpoint."""
+    success: list[dict[str, float]] = field(default_factory=list)
+    """Per checkpoint: task -> success rate."""
+    details: list[dict[str, Any]] = field(default_factory=list)
+    """Per checkpoint: the closed-loop report."""
+    loss_start: float = float("nan")
+    loss_end: float = float("nan")
+    tokens_per_chunk: float = float("nan")
+    params: int = 0
+
+
+def recipe(artifacts: Any, *, tokenizer: str, seed: int, steps: int, every: int, run_root: Path, quick: bool):
+    """The ``metaworld_cpu`` recipe pointed at ``artifacts`` (a :class:`~omnisat_train.sim.pipeline.SimArtifacts`)."""
+    from omnisat_train.training.registry import get_config
+
+    base = get_config("metaworld_cpu")
+    model = base.model
+    if quick:
+        model = dataclasses.replace(model, hidden_size=64, intermediate_size=128, num_hidden_layers=1)
+    return dataclasses.replace(
+        base,
+        model=dataclasses.replace(model, tokenizer_path=str(artifacts.text_tokenizer)),
+        action_tokenizer=dataclasses.replace(base.action_tokenizer, path=str(artifacts.action_tokenizer)),
+        data=dataclasses.replace(base.data, shard_dir=str(artifacts.shard_dir), mixture=str(artifacts.mixture)),
+        train=dataclasses.replace(base.train, max_steps=steps, seed=seed, warmup_steps=min(base.train.warmup_steps,
+                                                                                           max(1, steps // 10))),
+        checkpoint=dataclasses.replace(base.checkpoint, every_steps=every, keep_last=100),
+        output_dir=str(run_root), run_name=f"{tokenizer}_seed{seed}",
+    )  # fmt: skip
+
+
+def run_cell(artifacts: Any, loop_cfg: Any, *, tokenizer: str, seed: int, steps: int, every: int, run_root: Path,
+             quick: bool, video_dir: Path | None) -> CellResult:  # fmt: skip
+    from omnisat_train.policy import Policy
+    from omnisat_train.sim.closed_loop import evaluate_closed_loop
+    from omnisat_train.sim.demos import EMBODIMENT
+    from omnisat_train.training.checkpoint import list_checkpoints
+    from omnisat_train.training.trainer import train
+
+    cfg = recipe(artifacts, tokenizer=tokenizer, seed=seed, steps=steps, every=every, run_root=run_root,
+                 quick=quick)  # fmt: skip
+    elapsed: dict[int, float] = {}
+    clock = [0.0]
+
+    def on_step(out: Any) -> None:
+        clock[0] += out.seconds
+        elapsed[out.step] = clock[0]
+
+    result = train(cfg, on_step=on_step)
+    cell = CellResult(tokenizer=tokenizer, seed=seed, loss_start=result.summary.get("loss_start", float("nan")),
+                      loss_end=result.summary.get("loss_end", float("nan")))  # fmt: skip
+    checkpoints = list_checkpoints(cfg.run_dir)
+    for i, ckpt in enumerate(checkpoints):
+        step = int(ckpt.name)
+        policy = Policy.from_pretrained(ckpt)
+        cell.params = sum(p.numel() for p in policy.model.parameters())
+        last = i == len(checkpoints) - 1
+        t0 = time.perf_counter()
+        report = evaluate_closed_loop(policy, loop_cfg, embodiment=EMBODIMENT,
+                                      video_dir=video_dir if last else None, progress=False)  # fmt: skip
+        cell.steps.append(step)
+        cell.train_seconds.append(round(elapsed.get(step, float("nan")), 2))
+        cell.success.append({t: r.success_rate for t, r in report.tasks.items()})
+        cell.details.append({**report.to_dict(), "eval_seconds": round(time.perf_counter() - t0, 1)})
+        cell.tokens_per_chunk = float(np.mean([r.tokens_per_chunk for r in report.tasks.values()]))
+    return cell

@@ -1,0 +1,5 @@
+"""Simulated robots: Meta-World demonstrations, the training data built from them, and closed-loop evaluation.
+
+Optional: needs the ``sim`` extra (``pip install -e ".[sim]"``: metaworld, MuJoCo). Importing this package sets
+``MUJOCO_GL=egl`` (offscreen rendering on CPU) unless the caller chose a backend.
+"""

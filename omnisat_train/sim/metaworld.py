@@ -1,0 +1,128 @@
+"""Meta-World tasks for demonstrations and closed-loop evaluation: seeded layouts, goal visible, fast offscreen
+frames, the shipped scripted experts.
+
+Meta-World 3 (MIT, MuJoCo 3) ships a scripted expert per task. What it takes to use the environments as a policy
+benchmark, each measured on a 2-core CPU machine:
+
+- **The goal must be observable** (the goal-observable classes set ``_partially_observable = False`` and drop the
+  clipped observation space; with the goal hidden it is clipped to 0 and the experts score 0/20).
+- **A new seeded layout on every reset**: those classes freeze the layout after their first reset; we set
+  ``_freeze_rand_vec = False`` and ``seeded_rand_vec = True`` and seed the env's generator per episode, so episode
+  ``s`` of a task is the same layout in every run and every process.
+- **Frames at ~70 fps instead of 4–5**: no multisampling (``vis.quality.offsamples = 0``), no shadows or
+  reflections; frames come out upside down and are flipped. ``MUJOCO_GL=egl`` renders offscreen on CPU (Mesa);
+  it is set here before MuJoCo is imported unless the caller chose a backend.
+- Actions are 4-D: xyz mocap displacement (×0.01 m per step after clipping to ±1) and the gripper (−1 open,
+  +1 closed); the control rate is 80 Hz (frame_skip 5 × 2.5 ms).
+
+The policy's observation is one camera image and a compact state: the hand position and gripper opening, the
+first object's position, and the goal (``STATE_DIMS`` of the 39-D Meta-World observation).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+FPS = 80.0
+"""Meta-World's control rate: frame_skip 5 × timestep 2.5 ms."""
+ACTION_DIM = 4
+#: Indices of the 39-D observation fed as state: hand xyz, gripper opening, object xyz, goal xyz.
+STATE_DIMS = (0, 1, 2, 3, 4, 5, 6, 36, 37, 38)
+#: The tasks of the benchmark and their instruction (what the language model reads).
+INSTRUCTIONS = {
+    "reach-v3": "reach the red goal position",
+    "push-v3": "push the puck to the goal",
+    "pick-place-v3": "pick up the puck and place it at the goal",
+    "drawer-open-v3": "open the drawer",
+    "button-press-topdown-v3": "press the button from the top",
+}
+
+
+def _expert_class_name(task: str) -> str:
+    """``pick-place-v3`` -> ``SawyerPickPlaceV3Policy`` (Meta-World's naming)."""
+    return "Sawyer" + "".join(p.capitalize() for p in task.replace("-v3", "").split("-")) + "V3Policy"
+
+
+@dataclass
+class Observation:
+    """What the policy sees at one step (and the raw observation the expert reads)."""
+
+    image: np.ndarray
+    """``[H, W, 3]`` uint8, upright."""
+    state: np.ndarray
+    """``[len(STATE_DIMS)]`` float32."""
+    raw: np.ndarray
+    """The 39-D Meta-World observation."""
+
+
+class MetaWorldTask:
+    """One Meta-World task with seeded layouts, a fast renderer and its expert."""
+
+    def __init__(self, task: str, *, image_size: int = 64, camera: str = "corner", max_steps: int = 200) -> None:
+        import metaworld.policies as policies
+        import mujoco
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE as envs
+
+        key = f"{task}-goal-observable"
+        if key not in envs:
+            known = sorted(k.removesuffix("-goal-observable") for k in envs)
+            raise ValueError(f"unknown Meta-World task {task!r} (known: {', '.join(known)})")
+        self.task, self.camera, self.max_steps, self.image_size = task, camera, max_steps, image_size
+        self.instruction = INSTRUCTIONS.get(task, task.removesuffix("-v3").replace("-", " "))
+        self.env = envs[key]()
+        self.env._freeze_rand_vec = False
+        self.env.seeded_rand_vec = True
+        self.env.max_path_length = max(max_steps, self.env.max_path_length)
+        self.expert = getattr(policies, _expert_class_name(task))()
+        model = self.env.model
+        model.vis.quality.offsamples = 0
+        self.renderer = mujoco.Renderer(model, image_size, image_size)
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
+            self.renderer.scene.flags[flag] = False
+        self.steps = 0
+        self._raw: np.ndarray | None = None
+
+    def _observe(self, raw: np.ndarray) -> Observation:
+        self.renderer.update_scene(self.env.data, camera=self.camera)
+        image = np.ascontiguousarray(self.renderer.render()[::-1])
+        self._raw = raw
+        return Observation(image=image, state=raw[list(STATE_DIMS)].astype(np.float32), raw=raw)
+
+    def reset(self, seed: int) -> Observation:
+        """Layout ``seed`` of this task (the same in every process)."""
+        self.env.seed(int(seed))
+        raw, _ = self.env.reset()
+        self.steps = 0
+        return self._observe(raw)
+
+    def step(self, action: np.ndarray) -> tuple[Observation, bool, bool]:
+        """``(observation, success, done)``; ``done`` when the task succeeded or ``max_steps`` ran out."""
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (ACTION_DIM,) or not np.isfinite(a).all():
+            raise ValueError(f"action must be {ACTION_DIM} finite values, got {a!r}")
+        raw, _, _, _, info = self.env.step(np.clip(a, -1.0, 1.0))
+        self.steps += 1
+        success = bool(info["success"])
+        return self._observe(raw), success, success or self.steps >= self.max_steps
+
+    def expert_action(self) -> np.ndarray:
+        """The scripted expert's action for the current observation."""
+        if self._raw is None:
+            raise RuntimeError("reset() first")
+        return np.asarray(self.expert.get_action(self._raw), dtype=np.float32)
+
+    def close(self) -> None:
+        self.renderer.close()
+        self.env.close()
+
+    def __enter__(self) -> MetaWorldTask:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

@@ -1,0 +1,162 @@
+"""From nothing to training shards for Meta-World: demonstrations, a fitted VQ model, an action tokenizer, shards.
+
+``build_sim_data(out_dir, cfg, tokenizer=...)`` runs each step once and reuses its output afterwards (every part
+is written atomically, so a killed build resumes at the part it was in)::
+
+    out_dir/
+        demos/                      LeRobot v3.0 dataset of expert episodes (frames, state, actions, instructions)
+        vqvae/                      Emu3 VQ-VAE fitted on the demo frames (+ vq_fit_report.json)
+        text_tokenizer/             byte-level BPE on the instructions + Emu3 specials + visual tokens
+        tokenizers/<name>/          one action tokenizer per name (OmniSAT, FAST, BEAST, binning, ...)
+        shards/<name>/              pretokenized shards made with that tokenizer, and mixture.yaml
+
+Episodes of seeds ``0 .. episodes_per_task - 1`` (plus replacements for failed expert runs) are the training data;
+the closed-loop evaluation uses seeds from :data:`~omnisat_train.sim.closed_loop.EVAL_SEED_BASE`, never seen.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from omnisat_train.atomic import atomic_directory, atomic_write_text
+from omnisat_train.sim.demos import CAMERA_KEY, EMBODIMENT, STATE_KEY, record_demos
+from omnisat_train.sim.metaworld import ACTION_DIM, FPS
+
+#: Action tokenizers the benchmark compares, by name: (fit kind, config overrides / options).
+TOKENIZERS = ("omnisat", "omnisat_paper", "fast", "beast", "binning")
+
+
+@dataclass(frozen=True)
+class SimDataConfig:
+    """The demonstrations and how they become samples."""
+
+    tasks: tuple[str, ...] = ("reach-v3", "push-v3", "pick-place-v3")
+    """Meta-World tasks to demonstrate."""
+    episodes_per_task: int = 100
+    """Successful expert episodes per task."""
+    image_size: int = 64
+    camera: str = "corner"
+    action_noise: float = 0.0
+    """DART noise on the executed expert actions (the recorded ones stay clean)."""
+    chunk_steps: int = 16
+    """Action chunk T in steps (0.2 s at 80 Hz)."""
+    keyframe_stride_steps: int = 4
+    """Steps between training keyframes (every keyframe is one sample: the policy sees the current frame only)."""
+    state_bins: int = 256
+    """Bins per state dimension (0: no state input)."""
+    use_images: bool = True
+    """Feed the camera frame (False: state only, to measure what vision adds)."""
+    vq_epochs: int = 20
+    """Epochs of the VQ-VAE fit over the demo keyframes."""
+
+
+@dataclass
+class SimArtifacts:
+    root: Path
+    shard_dir: Path
+    mixture: Path
+    action_tokenizer: Path
+    text_tokenizer: Path
+    vqvae: Path | None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def _layout():
+    from omnisat_train.tokenizer.layout import ActionLayout
+
+    return ActionLayout(dim=ACTION_DIM, position=(0, 1, 2), gripper=(3,))
+
+
+def embodiment_spec(demos: Path, cfg: SimDataConfig):
+    from omnisat_train.data.embodiment import EmbodimentSpec, SourceSpec
+
+    options: dict[str, Any] = {"state_keys": [STATE_KEY]} if cfg.state_bins else {}
+    return EmbodimentSpec(
+        name=EMBODIMENT, source=SourceSpec("lerobot", str(demos), options), layout=_layout(), fps=FPS,
+        chunk_s=cfg.chunk_steps / FPS, keyframe_stride_s=cfg.keyframe_stride_steps / FPS,
+        camera_views=(CAMERA_KEY.format(cfg.camera),) if cfg.use_images else (), state_bins=cfg.state_bins,
+    )  # fmt: skip
+
+
+def fit_tokenizer(name: str, episodes: list[np.ndarray], chunk_steps: int, out: Path) -> Any:
+    """Fit action tokenizer ``name`` (:data:`TOKENIZERS`) on the demo actions and save it to ``out``."""
+    from omnisat_train.tokenizer.config import preset
+    from omnisat_train.tokenizer.fit import EmbodimentData
+    from omnisat_train.tokenizer.registry import fit_action_tokenizer
+
+    data = [EmbodimentData(EMBODIMENT, episodes, _layout())]
+    if name == "omnisat":
+        tok = fit_action_tokenizer("omnisat", data, preset("default", chunk_len=chunk_steps), progress=False)
+    elif name == "omnisat_paper":
+        tok = fit_action_tokenizer("omnisat", data, preset("paper", chunk_len=chunk_steps), progress=False)
+    elif name in ("fast", "beast", "binning"):
+        tok = fit_action_tokenizer(name, data, None, chunk_len=chunk_steps, stride=max(1, chunk_steps // 4))
+    else:
+        raise ValueError(f"unknown action tokenizer {name!r} (known: {', '.join(TOKENIZERS)})")
+    tok.save_pretrained(str(out))
+    return tok
+
+
+def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = "omnisat",
+                   progress: bool = True) -> SimArtifacts:  # fmt: skip
+    """Build (or reuse) everything a Meta-World training run needs with action tokenizer ``tokenizer``."""
+    from transformers import Emu3VQVAE, PreTrainedTokenizerFast
+
+    from omnisat_train.core.vision import VQImageEncoder
+    from omnisat_train.data.pretokenize import pretokenize
+    from omnisat_train.data.spec_episodes import read_spec_episodes
+    from omnisat_train.data.tokenization import Tokenizers
+    from omnisat_train.episodes.episode import Episode
+    from omnisat_train.smoke.text_tokenizer import train_instruction_tokenizer
+    from omnisat_train.tokenizer.registry import load_action_tokenizer
+
+    root = Path(out_dir).resolve()
+    root.mkdir(parents=True, exist_ok=True)
+    demos = root / "demos"
+    if not (demos / "meta" / "info.json").is_file():
+        record_demos(cfg.tasks, cfg.episodes_per_task, demos, image_size=cfg.image_size, camera=cfg.camera,
+                     action_noise=cfg.action_noise, progress=progress)  # fmt: skip
+    spec = embodiment_spec(demos, cfg)
+    episodes = [e for e in read_spec_episodes(spec) if isinstance(e, Episode)]
+
+    vq_dir = root / "vqvae"
+    frames = None
+    if cfg.use_images:
+        if not (vq_dir / "config.json").is_file():
+            from omnisat_train.data.vq_fit import fit_vqvae
+
+            keyframes = np.concatenate([e.frames[:: cfg.keyframe_stride_steps, 0] for e in episodes])
+            fit_vqvae(keyframes, vq_dir, epochs=cfg.vq_epochs, progress=progress)
+        frames = VQImageEncoder(Emu3VQVAE.from_pretrained(vq_dir).eval())
+    codebook = frames.model.config.codebook_size if frames is not None else None
+
+    text_dir = root / "text_tokenizer"
+    if not (text_dir / "tokenizer.json").is_file():
+        texts = [*sorted({e.instruction for e in episodes if e.instruction}), " ".join(map(str, range(256)))]
+        text = train_instruction_tokenizer(texts, vocab_size=384, codebook_size=codebook or 1)
+        with atomic_directory(text_dir) as tmp:
+            text.save_pretrained(tmp)
+    text = PreTrainedTokenizerFast.from_pretrained(text_dir)
+
+    tok_dir = root / "tokenizers" / tokenizer
+    if (tok_dir / "tokenizer_config.json").is_file():
+        action = load_action_tokenizer(tok_dir)
+    else:
+        action = fit_tokenizer(tokenizer, [e.actions for e in episodes], cfg.chunk_steps, tok_dir)
+
+    shard_dir = root / "shards" / tokenizer
+    pretokenize([spec], Tokenizers(action=action, frames=frames, text=text), shard_dir, episodes={EMBODIMENT: episodes},
+                episodes_per_shard=64, progress=progress)  # fmt: skip
+    mixture = shard_dir / "mixture.yaml"
+    atomic_write_text(mixture, json.dumps({
+        "name": f"metaworld_{tokenizer}", "description": "Meta-World expert demonstrations",
+        "sources": [{"embodiment": EMBODIMENT, "shards": f"{EMBODIMENT}/shard-*.tar", "weight": 1}],
+    }, indent=2))  # fmt: skip  (JSON is YAML)
+    info = {"config": asdict(cfg), "tokenizer": tokenizer, "episodes": len(episodes),
+            "steps": int(sum(len(e) for e in episodes))}  # fmt: skip
+    return SimArtifacts(root, shard_dir, mixture, tok_dir, text_dir, vq_dir if cfg.use_images else None, info)
