@@ -3,6 +3,8 @@
     .venv/bin/python -m benchmarks.tokenizers --quick          # CI-sized, < 5 min on 2 cores
     .venv/bin/python -m benchmarks.tokenizers                  # full sweeps (long: OmniSAT fits dominate)
     .venv/bin/python -m benchmarks.tokenizers --root PATH      # dev data (default: ../shared/data, else tests/data)
+    .venv/bin/python -m benchmarks.tokenizers --sweeps klt --methods omnisat   # the KLT quantizer's fronts
+    .venv/bin/python -m benchmarks.tokenizers --datasets robosuite --sweeps throughput   # default environment
 
 Run it as a module from the repository root (where ``benchmarks`` is importable). The package: ``data`` (the
 datasets and their split), ``measure`` (one record per fitted tokenizer), ``methods`` (the grids, the fits and the
@@ -13,5 +15,8 @@ chunks of ``T`` steps at the dataset's rate with a stated stride, every method f
 measured on the test chunks. All MAEs are in ONE normalization per dataset (train-split 1st/99th percentiles -> +-1,
 not clipped), so methods with different internal stats compare on the same scale. Writes
 ``benchmarks/results/tokenizers.json`` (list of records), ``tokenizers.md`` (a table per dataset) and
-``tokenizers_<dataset>.png`` (Pareto: values per token vs MAE, log-log, every point labelled).
+``tokenizers_<dataset>.png`` (Pareto: values per token vs MAE, log-log, each family's front drawn; only the front
+points and the presets labelled, a label that would overlap a placed one left out). Matched-error tables at T = 30
+and at each dataset's natural chunk length (1 s, from the horizon sweep), with OmniSAT / FAST and OmniSAT / BEAST
+ratio rows.
 """

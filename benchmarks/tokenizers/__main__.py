@@ -20,6 +20,7 @@ from benchmarks.tokenizers.methods import (
     fit_omnisat,
     fit_pooled,
     fit_speed,
+    klt_grid,
     omnisat_grid,
     omnisat_record,
     run_baselines,
@@ -51,8 +52,8 @@ def main() -> None:
     p.add_argument("--methods", default="fast,beast,binning,omnisat", help="comma-separated method families")
     p.add_argument("--sweeps", default="grid,pooled,horizon,speed",
                    help="full-run parts: grid (every method per dataset), pooled (one OmniSAT over all datasets), "
-                   "horizon (T = 10/20/50 for OmniSAT and FAST), speed (fit on 1M chunks), throughput (encode/decode "
-                   "rates of FAST and OmniSAT back to back; not in the default list: run it alone)")  # fmt: skip
+                   "horizon (T = 10/20/50 for OmniSAT and FAST), klt (the KLT + scalar quantizer's step x control points fronts), speed (fit on 1M chunks), throughput (encode/decode "
+                   "rates of FAST and OmniSAT back to back in the default environment (torch threads left as they are); not in the default list: run it alone)")  # fmt: skip
     p.add_argument(
         "--only", default=None, help="comma-separated method labels to run (default: all of the grid)"
     )
@@ -72,7 +73,7 @@ def main() -> None:
                    "tokenizers.json (a newer record replaces one with the same dataset/method/horizon), rewrite "
                    "the tables and plots, run nothing")  # fmt: skip
     args = p.parse_args()
-    if args.threads:
+    if args.threads and args.sweeps != "throughput":  # throughput: the user's default environment
         __import__("torch").set_num_threads(args.threads)
     methods = set(args.methods.split(","))
     sweeps = set(args.sweeps.split(","))
@@ -108,6 +109,8 @@ def main() -> None:
             records += run_baselines(data, args.quick, methods, only)
             if "omnisat" in methods and name != "bridge" and (not args.quick or name == "robosuite"):
                 records += run_omnisat_grid(data, args.quick, steps, only)
+        if "klt" in sweeps and "omnisat" in methods and name != "bridge":
+            records += run_omnisat_grid(data, args.quick, steps, only, grid=klt_grid(steps, data["T"]))
     spline_sets = [
         d for n, d in datas.items() if n != "bridge"
     ]  # Bridge: 10-step episodes, no 30-step window

@@ -15,11 +15,13 @@ from omnisat_train.tokenizer.normalize import RunningStats
 THROUGHPUT_BATCH = 4096
 
 DATASETS: dict[str, dict[str, Any]] = {
-    # name: registry sources pooled as one embodiment, chunk length T (steps), stride (steps)
-    "robosuite": {"sources": ["robosuite_panda", "robosuite_handover"], "T": 30, "stride": 10},
-    "puma": {"sources": ["puma_abb", "puma_kinova"], "T": 30, "stride": 10},
-    "myodm_wrist": {"sources": ["myodm_wrist"], "T": 30, "stride": 10},
-    "bridge": {"sources": ["bridge"], "T": 10, "stride": 2},  # smoke check only: 10-step episodes
+    # name: registry sources pooled as one embodiment, chunk length T (steps), stride (steps), natural chunk length
+    # (1 s of steps at the dataset's rate; the horizon sweep's T = 10 / 20 / 50 covers each)
+    "robosuite": {"sources": ["robosuite_panda", "robosuite_handover"], "T": 30, "stride": 10, "natural_T": 20},
+    "puma": {"sources": ["puma_abb", "puma_kinova"], "T": 30, "stride": 10, "natural_T": 10},
+    "myodm_wrist": {"sources": ["myodm_wrist"], "T": 30, "stride": 10, "natural_T": 50},
+    # smoke check only: 10-step episodes (no T = 30 window); 10 steps is the whole episode at 5 Hz
+    "bridge": {"sources": ["bridge"], "T": 10, "stride": 2, "natural_T": 10},
 }
 
 

@@ -93,22 +93,32 @@ def measure(
         rec["codebook_usage"] = tok.codebook_usage(test, emb)
     if "fit_mae_norm" in rec:
         rec["quant_mae_norm"] = rec["mae_norm"] - rec["fit_mae_norm"]
-    # Throughput at batch 4096 distinct chunks, encode includes BPE; best of 3 (the machine is shared).
-    batch = throughput_batch(data)
+    rec.update(rates(data, tok, omnisat=omnisat))
+    if PARTIAL is not None:  # one JSON line per record as it is made: a long run that dies keeps its results
+        with PARTIAL.open("a") as f:
+            f.write(json.dumps(rec) + "\n")
+    return rec
+
+
+def rates(data: dict, tok: Any, *, omnisat: bool = False, repeats: int = 3) -> dict[str, float]:
+    """Encode / decode chunks per second at batch 4096 distinct chunks, encode including BPE; best of ``repeats``
+    (the machine is shared), with the median beside it."""
+    batch, T = throughput_batch(data), data["T"]
+    emb = data["name"] if omnisat else None
     enc_s, dec_s = [], []
-    for _ in range(3):
+    for _ in range(repeats):
         t0 = time.perf_counter()
         bids = tok.encode(batch, embodiment=emb) if omnisat else tok.encode(batch, clip=True)
         t1 = time.perf_counter()
         tok.decode(bids, T, embodiment=emb)
         enc_s.append(t1 - t0)
         dec_s.append(time.perf_counter() - t1)
-    rec["encode_chunks_per_s"] = THROUGHPUT_BATCH / min(enc_s)
-    rec["decode_chunks_per_s"] = THROUGHPUT_BATCH / min(dec_s)
-    if PARTIAL is not None:  # one JSON line per record as it is made: a long run that dies keeps its results
-        with PARTIAL.open("a") as f:
-            f.write(json.dumps(rec) + "\n")
-    return rec
+    return {
+        "encode_chunks_per_s": THROUGHPUT_BATCH / min(enc_s),
+        "decode_chunks_per_s": THROUGHPUT_BATCH / min(dec_s),
+        "encode_chunks_per_s_median": THROUGHPUT_BATCH / float(np.median(enc_s)),
+        "decode_chunks_per_s_median": THROUGHPUT_BATCH / float(np.median(dec_s)),
+    }
 
 
 def _pad(tok: Any, x_coded: np.ndarray) -> np.ndarray:

@@ -103,6 +103,29 @@ def omnisat_grid(quick: bool, steps: int, T: int) -> list[tuple[str, Any]]:
     return grid
 
 
+#: The rate knob of the ``klt`` quantizer (normalized units) and the control points of the KLT grid.
+KLT_STEPS = (0.02, 0.035, 0.06, 0.1, 0.17, 0.3)
+KLT_NUM_CTRL = (12, 20, 30)
+
+
+def klt_cfg(n: int | str, step: float, T: int, steps: int, symbols: int = 1024, vocab: int = 2048) -> Any:
+    """B-spline control points -> KLT -> scalar quantization at ``step`` (position, rotation and any other
+    continuous group), the default's gripper (one degree-0 segment per step, one 64-code level) unchanged."""
+    from omnisat_train.tokenizer.config import GroupConfig, OmniSATConfig
+
+    klt = GroupConfig(symbols, 3, num_ctrl=n, scalar_step=step)
+    groups = {"position": klt, "rotation": klt, "gripper": GroupConfig(64, 0, num_ctrl=T, num_levels=1)}
+    return OmniSATConfig(groups=groups, default_group=klt, bpe_vocab_size=vocab,
+                         **_omnisat_fit_settings(steps))  # fmt: skip
+
+
+def klt_grid(steps: int, T: int) -> list[tuple[str, Any]]:
+    """The ``klt`` quantizer's fronts: the step (rate knob) at each number of control points."""
+    grid = [(f"OmniSAT klt N{n} s{st:g}", klt_cfg(n, st, T, steps)) for n in KLT_NUM_CTRL for st in KLT_STEPS]
+    # Half the symbols (more room for merges; the finest steps clip the largest component).
+    return grid + [(f"OmniSAT klt N20 s{st:g} K512", klt_cfg(20, st, T, steps, symbols=512)) for st in KLT_STEPS]
+
+
 def _omnisat_fit_settings(steps: int) -> dict[str, Any]:
     """Fit settings of every benchmark OmniSAT run (moderate batch: 2 shared cores); the fit report is skipped."""
     return {
@@ -206,9 +229,11 @@ def omnisat_record(data: dict, label: str, cfg: Any, tok: Any, fit_s: float) -> 
     return rec
 
 
-def run_omnisat_grid(data: dict, quick: bool, steps: int, only: set[str] | None = None) -> list[dict]:
+def run_omnisat_grid(
+    data: dict, quick: bool, steps: int, only: set[str] | None = None, grid: list | None = None
+) -> list[dict]:
     out = []
-    grid = omnisat_grid(quick, steps, data["T"])
+    grid = grid if grid is not None else omnisat_grid(quick, steps, data["T"])
     labels = {label for label, _ in grid}
     for label, cfg in grid:
         if only is not None and label not in only:
@@ -226,10 +251,21 @@ def run_omnisat_grid(data: dict, quick: bool, steps: int, only: set[str] | None 
 
 
 def throughput_run(data: dict) -> list[dict]:
-    """Encode/decode rates of FAST and OmniSAT back to back in one process (run it alone: ``--sweeps throughput``).
+    """Encode/decode rates of FAST and OmniSAT back to back in one process, in the user's default environment
+    (torch's and OpenBLAS's default thread counts: run it alone, ``--sweeps throughput``, which leaves torch's
+    threads as they are).
 
+    Every OmniSAT tokenizer gets three rows: as shipped (the tokenizer limits BLAS to one thread inside encode /
+    decode, ``omnisat_train.tokenizer.threads``), ``[limit off]`` (that limit disabled: the environment's BLAS
+    threads, what earlier versions did) and ``[1 BLAS thread env]`` (the whole measurement under
+    ``threadpool_limits(1, "blas")``, like ``OPENBLAS_NUM_THREADS=1``). The ids of the three are asserted equal.
     OmniSAT is fitted briefly (50 steps): the rates depend on the configuration and on the token counts, which
     the short fit gets close to (the records carry their own tokens and MAE)."""
+    from threadpoolctl import threadpool_limits
+
+    from benchmarks.tokenizers.data import throughput_batch
+    from benchmarks.tokenizers.measure import rates
+    from omnisat_train.tokenizer import threads
     from omnisat_train.tokenizer.config import OmniSATConfig, preset
 
     out = []
@@ -238,10 +274,22 @@ def throughput_run(data: dict) -> list[dict]:
             tok = fit_baseline(kind, data["name"], data["train_chunks"], data["layout"], cfg)
             out.append(measure(data, f"{label} (throughput run)", cfg, tok, 0.0))
     fast = _omnisat_fit_settings(50)
+    batch = throughput_batch(data)
     for label, cfg in [("OmniSAT default", OmniSATConfig(**fast)), ("OmniSAT paper", preset("paper", **fast)),
-                       (f"OmniSAT N8 L4 grip-N{data['T']} grip-L1", OmniSATConfig(num_ctrl=8, num_levels=4, residual_tol=None, **fast))]:  # fmt: skip
+                       ("OmniSAT N20 L8", OmniSATConfig(num_ctrl=20, residual_tol=None, **fast))]:  # fmt: skip
         tok, fit_s = fit_omnisat(data, cfg)
-        out.append(omnisat_record(data, f"{label} (throughput run)", cfg, tok, fit_s))
+        rec = omnisat_record(data, f"{label} (throughput run)", cfg, tok, fit_s)
+        out.append(rec)
+        ids = tok.encode(batch, data["name"])
+        try:
+            threads.ENABLED = False
+            out.append({**rec, "method": f"{rec['method']} [limit off]", **rates(data, tok, omnisat=True)})
+            assert tok.encode(batch, data["name"]) == ids, "ids differ without the BLAS limit"
+        finally:
+            threads.ENABLED = True
+        with threadpool_limits(1, "blas"):
+            out.append({**rec, "method": f"{rec['method']} [1 BLAS thread env]", **rates(data, tok, omnisat=True)})
+            assert tok.encode(batch, data["name"]) == ids, "ids differ under one BLAS thread"
     for r in out:
         print(
             f"  {r['method']}: encode {r['encode_chunks_per_s']:.0f}/s, decode {r['decode_chunks_per_s']:.0f}/s"

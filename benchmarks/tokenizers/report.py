@@ -56,10 +56,16 @@ def markdown(
             continue
         if ds in DATASETS:
             lines += [
-                "Matched error (Pareto front of each family at the dataset's T, interpolated log-log):",
+                f"Matched error at T={DATASETS[ds]['T']} (Pareto front of each family, interpolated log-log; "
+                "`A / B` rows: A's values/token over B's at that error):",
                 "",
             ]
             lines += matched_table(records, ds)
+            nat = DATASETS[ds].get("natural_T")
+            if nat and nat != DATASETS[ds]["T"] and any(r["dataset"] == ds and r["horizon"] == nat for r in rows):
+                lines += [f"Matched error at the natural chunk length T={nat} (1 s; the horizon sweep's methods only):",
+                          ""]  # fmt: skip
+                lines += matched_table(records, ds, nat)
         groups = list(rows[0]["group_mae_orig"])
         lines.append(
             "| method | T | tokens mean (p99/max) | values/tok | steps/tok | MAE norm | MAE unclipped | clip% | max err | "
@@ -85,14 +91,24 @@ MAE_TARGETS = (3e-2, 2e-2, 1e-2, 5e-3)
 
 
 def family(method: str) -> str:
-    """Method family for the fronts: FAST (reference order), FAST-dofmajor, BEAST, Binning, OmniSAT, OmniSAT-pooled,
-    OmniSAT-paper (the paper preset, always reported on its own)."""
+    """Method family for the fronts: FAST (reference order), FAST-dofmajor, BEAST, Binning, OmniSAT (the residual-VQ
+    grid), OmniSAT-klt (the KLT + scalar quantizer and the default), OmniSAT-pooled, OmniSAT-paper (the paper
+    preset, always reported on its own)."""
     head = method.split()[0]
     if head == "FAST-refsplit":
         return "FAST"
     if method.endswith("paper"):
         return head + "-paper" if head == "OmniSAT" else head
+    if head == "OmniSAT" and (" klt " in f" {method} " or method == "OmniSAT default"):
+        return "OmniSAT-klt"  # the KLT + scalar quantizer's grid and the default (one of its points)
     return head
+
+
+def families(method: str) -> list[str]:
+    """The fronts a record belongs to: its :func:`family`, and for the KLT and RVQ grids also ``OmniSAT-all``, the
+    best of every non-paper, non-pooled OmniSAT configuration."""
+    fam = family(method)
+    return [fam, "OmniSAT-all"] if fam in ("OmniSAT", "OmniSAT-klt") else [fam]
 
 
 def _on_front(r: dict) -> bool:
@@ -110,60 +126,108 @@ def front(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
     return out
 
 
-def at_mae(points: list[tuple[float, float]], target: float) -> str:
-    """Values/token the family's front reaches at ``target`` MAE (log-log interpolation, no extrapolation):
-    '-' if it never gets that low, '>=x' if even its coarsest point is below the target."""
+def at_mae_value(points: list[tuple[float, float]], target: float) -> tuple[str, float | None]:
+    """``(kind, values/token)`` the family's front reaches at ``target`` MAE (log-log interpolation, no
+    extrapolation): kind ``"-"`` (never that low, value None), ``">="`` (even its coarsest point is below: the value
+    is that point's) or ``"="``."""
     f = front(points)
     if not f or f[0][1] > target:
-        return "-"
+        return "-", None
     if f[-1][1] <= target:
-        return f">={f[-1][0]:.1f}"
+        return ">=", f[-1][0]
     for (v0, m0), (v1, m1) in itertools.pairwise(f):
         if m0 <= target <= m1:
             w = 0.0 if m1 == m0 else math.log(target / m0) / math.log(m1 / m0)
-            return f"{math.exp(math.log(v0) + w * math.log(v1 / v0)):.1f}"
-    return "-"
+            return "=", math.exp(math.log(v0) + w * math.log(v1 / v0))
+    return "-", None
 
 
-def matched_table(records: list[dict], ds: str) -> list[str]:
-    rows = [r for r in records if r["dataset"] == ds and r["horizon"] == DATASETS[ds]["T"] and _on_front(r)]
-    fams = list(dict.fromkeys(family(r["method"]) for r in rows))
+def at_mae(points: list[tuple[float, float]], target: float) -> str:
+    """:func:`at_mae_value` as a table cell: '-', '>=x' or 'x'."""
+    kind, v = at_mae_value(points, target)
+    return "-" if v is None else f"{'>=' if kind == '>=' else ''}{v:.1f}"
+
+
+def _ratio(ours: tuple[str, float | None], ref: tuple[str, float | None]) -> str:
+    """``ours / ref`` where both are reached ('>=' on ours makes it a lower bound; '-' where either never is)."""
+    if ours[1] is None or ref[1] is None or ref[0] == ">=":
+        return "-"
+    return f"{'>=' if ours[0] == '>=' else ''}{ours[1] / ref[1]:.2f}x"
+
+
+def matched_table(records: list[dict], ds: str, horizon: int | None = None) -> list[str]:
+    """Values/token per family at each target MAE; OmniSAT families also as a ratio to FAST's and BEAST's front."""
+    t = horizon or DATASETS[ds]["T"]
+    rows = [r for r in records if r["dataset"] == ds and r["horizon"] == t and _on_front(r)]
+    fams = list(dict.fromkeys(f for r in rows for f in families(r["method"])))
+    pts = {f: [(r["values_per_token"], r["mae_norm"]) for r in rows if f in families(r["method"])] for f in fams}
     lines = ["| family: values/token at test MAE = | " + " | ".join(f"{t:g}" for t in MAE_TARGETS)
              + " | lowest MAE (its values/token) |", "|---|" + "---|" * (len(MAE_TARGETS) + 1)]  # fmt: skip
     for fam in fams:
-        pts = [(r["values_per_token"], r["mae_norm"]) for r in rows if family(r["method"]) == fam]
-        best = min(pts, key=lambda p: p[1])
+        best = min(pts[fam], key=lambda p: p[1])
         lines.append(
             f"| {fam} | "
-            + " | ".join(at_mae(pts, t) for t in MAE_TARGETS)
+            + " | ".join(at_mae(pts[fam], t) for t in MAE_TARGETS)
             + f" | {best[1]:.3g} ({best[0]:.2f}) |"
         )
+    for ref in ("FAST", "BEAST"):
+        if ref not in pts:
+            continue
+        for fam in (f for f in fams if f.startswith("OmniSAT")):
+            cells = [_ratio(at_mae_value(pts[fam], t), at_mae_value(pts[ref], t)) for t in MAE_TARGETS]
+            lines.append(f"| {fam} / {ref} | " + " | ".join(cells) + " | |")
     return [*lines, ""]
 
 
-def pareto_plot(records: list[dict], ds: str, path: Path) -> None:
+def _label_points(ax: Any, rows: list[dict]) -> None:
+    """Label each family's Pareto-front points and the presets (default / paper), skipping a label that would
+    overlap one already placed (presets first); the rest stay unlabelled dots."""
+    fams = {family(r["method"]) for r in rows}
+    on_front = set()
+    for fam in fams:
+        fr = set(front([(r["values_per_token"], r["mae_norm"]) for r in rows if family(r["method"]) == fam]))
+        on_front |= {id(r) for r in rows if family(r["method"]) == fam and (r["values_per_token"], r["mae_norm"]) in fr}
+    preset = [r for r in rows if r["method"].endswith((" default", " paper"))]
+    cands = preset + [r for r in rows if id(r) in on_front and r not in preset]
+    placed: list[tuple[float, float, float]] = []  # (log10 x, log10 y, half width in log10 x)
+    x0, x1 = ax.get_xlim()
+    y0, y1 = ax.get_ylim()
+    span_x, span_y = math.log10(x1 / x0), math.log10(y1 / y0)
+    for r in cands:
+        text = r["method"].split(" ", 1)[-1]
+        lx, ly = math.log10(r["values_per_token"]), math.log10(r["mae_norm"])
+        half = 0.0055 * len(text) * span_x  # ~ fontsize-6 characters on a 9-inch axis
+        if any(abs(lx + half - px - ph) < half + ph and abs(ly - py) < 0.028 * span_y for px, py, ph in placed):
+            continue
+        placed.append((lx, ly, half))
+        ax.annotate(text, (r["values_per_token"], r["mae_norm"]), fontsize=6, xytext=(3, 2),
+                    textcoords="offset points", fontweight="bold" if r in preset else "normal")  # fmt: skip
+
+
+def pareto_plot(records: list[dict], ds: str, path: Path, horizon: int | None = None) -> None:
     plt = pyplot()
-    rows = [r for r in records if r["dataset"] == ds and r["horizon"] == DATASETS[ds]["T"] and _on_front(r)]
+    t = horizon or DATASETS[ds]["T"]
+    rows = [r for r in records if r["dataset"] == ds and r["horizon"] == t and _on_front(r)]
     fig, ax = plt.subplots(figsize=(9, 6))
     colors = {"FAST": "tab:blue", "FAST-refsplit": "tab:cyan", "FAST-dofmajor": "tab:purple", "BEAST": "tab:orange",
-              "Binning": "tab:gray", "OmniSAT": "tab:green"}  # fmt: skip
-    for fam in colors:
-        pts = [r for r in rows if r["method"].split()[0] == fam]
+              "Binning": "tab:gray", "OmniSAT": "tab:green", "OmniSAT-pooled": "tab:olive",
+              "OmniSAT-paper": "tab:red", "OmniSAT-klt": "tab:brown"}  # fmt: skip
+    for fam, color in colors.items():
+        pts = [r for r in rows if family(r["method"]) == fam]
         if not pts:
             continue
-        ax.scatter(
-            [r["values_per_token"] for r in pts], [r["mae_norm"] for r in pts], c=colors[fam], label=fam, s=25
-        )
-        for r in pts:
-            ax.annotate(r["method"].split(" ", 1)[-1], (r["values_per_token"], r["mae_norm"]), fontsize=6,
-                        xytext=(3, 2), textcoords="offset points")  # fmt: skip
+        ax.scatter([r["values_per_token"] for r in pts], [r["mae_norm"] for r in pts], c=color, label=fam, s=18)
+        fr = front([(r["values_per_token"], r["mae_norm"]) for r in pts])
+        ax.plot([p[0] for p in fr], [p[1] for p in fr], c=color, lw=0.8, alpha=0.7)
     ax.set_xscale("log")
     ax.set_yscale("log")
+    _label_points(ax, rows)
     ax.set_xlabel("values per token (T*D / E[tokens]), higher is better")
     ax.set_ylabel("test MAE, normalized units (lower is better)")
-    ax.set_title(f"{ds}: {rows[0]['split'] if rows else ''}", fontsize=8)
+    ax.set_title(f"{ds}, T={t}: {rows[0]['split'] if rows else ''}", fontsize=8)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    if rows:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     save_figure(fig, path, dpi=120)
 

@@ -19,7 +19,23 @@ class GroupConfig:
     """Control points per DoF; None takes :attr:`OmniSATConfig.num_ctrl`; ``"chunk_len"`` one per fitted step (a
     degree-0 gripper then represents every switch time exactly)."""
     num_levels: int | None = None
-    """Residual levels of this group; None takes :attr:`OmniSATConfig.num_levels` (a binary gripper needs fewer)."""
+    """Residual levels of this group; None takes :attr:`OmniSATConfig.num_levels` (a binary gripper needs fewer).
+    With :attr:`scalar_step` the group has one code per control point instead (its KLT components)."""
+    scalar_step: float | None = None
+    """None: residual VQ (the paper's). A float: the ``klt`` quantizer: the control points of each DoF are rotated by
+    a KLT (PCA fitted on the training control points, shared by the group's DoFs) and every component is rounded to
+    a multiple of this step (normalized units), its symbol ``round(c / step) + codebook_size // 2`` clipped to
+    ``[0, codebook_size)``; the BPE then entropy-codes the symbols (small components round to the zero symbol and
+    merge into runs). The rate knob: a smaller step costs more tokens for a lower error (``quantize.py``)."""
+
+
+#: Default epoch budget of a fit (see :attr:`OmniSATConfig.epochs`).
+DEFAULT_EPOCHS = 2.0
+
+#: Fields added after format 1, with the value that reproduces the behaviour before they existed: left out of
+#: :meth:`OmniSATConfig.to_dict` (and the content hash) while they hold it, filled in when a saved file lacks them.
+LEGACY_FIELDS: dict[str, Any] = {}
+GROUP_LEGACY_FIELDS: dict[str, Any] = {"scalar_step": None}
 
 
 def _paper_groups() -> dict[str, GroupConfig]:
@@ -31,12 +47,20 @@ def _paper_groups() -> dict[str, GroupConfig]:
     }
 
 
+#: The default quantizer of a continuous group: 20 control points, KLT, step 0.1 (normalized units), 512 symbols.
+#: Chosen on robosuite and PUMA (held-out episodes; MyoDM wrist only reported): N12 leaves PUMA's real-robot motion
+#: a fit floor of 3.6e-2 (N20: 1.4e-2); step 0.1 lands near the error of FAST at scale 10 (robosuite 1.9e-2, PUMA
+#: 2.3e-2); 512 symbols leave the 2048 vocabulary ~5% fewer tokens than 1024 at equal error (docs/tokenizer.md).
+DEFAULT_CONTINUOUS = GroupConfig(codebook_size=512, degree=3, num_ctrl=20, scalar_step=0.1)
+
+
 def _default_groups() -> dict[str, GroupConfig]:
-    """The paper's groups, but a gripper with one segment per step and one level: every switch time is a code
-    (robosuite: gripper MAE 0.015 -> 0.006 at 3 codes fewer per chunk; docs/tokenizer.md)."""
+    """Position and rotation (and any group not listed, :attr:`OmniSATConfig.default_group`): KLT + scalar
+    quantization (:data:`DEFAULT_CONTINUOUS`). The gripper as before: one degree-0 segment per step and one 64-code
+    level, every switch time a code (robosuite: gripper MAE 0.015 -> 0.006 at 3 codes fewer per chunk)."""
     return {
-        "position": GroupConfig(codebook_size=256, degree=3),
-        "rotation": GroupConfig(codebook_size=256, degree=3),
+        "position": DEFAULT_CONTINUOUS,
+        "rotation": DEFAULT_CONTINUOUS,
         "gripper": GroupConfig(codebook_size=64, degree=0, num_ctrl="chunk_len", num_levels=1),
     }
 
@@ -58,7 +82,7 @@ class OmniSATConfig:
     chunks to 0.0 on every step (``bspline.py``)."""
     groups: dict[str, GroupConfig] = field(default_factory=_default_groups)
     """Per-group settings; groups not listed use :attr:`default_group`."""
-    default_group: GroupConfig = GroupConfig()
+    default_group: GroupConfig = DEFAULT_CONTINUOUS
     """Settings for groups not in :attr:`groups` (e.g. ``fingers``)."""
 
     # --- encodable range ---
@@ -116,10 +140,14 @@ class OmniSATConfig:
     """Steps per chunk (T) during fitting; encode/decode accept any T >= 2."""
     extra_chunk_lens: tuple[int, ...] = ()
     """Further chunk lengths sampled during fitting (consistency across horizons)."""
-    steps: int = 1000
-    """Optimizer/EMA steps (ignored when :attr:`epochs` is set)."""
-    epochs: float | None = None
-    """Train for this many passes over all stride-1 windows instead of :attr:`steps`."""
+    steps: int | None = None
+    """Optimizer/EMA steps; when set it wins over :attr:`epochs` (tests, benchmarks, a fixed budget)."""
+    epochs: float | None = DEFAULT_EPOCHS
+    """Without :attr:`steps`: train for this many passes over all stride-1 training windows (at least
+    ``fit.MIN_EPOCH_STEPS`` steps, so a small dataset still gets some EMA steps), so the budget scales with the
+    data: the earlier fixed 1000 steps x 8192 windows took minutes on 2 cores whatever the dataset's size
+    (docs/tokenizer.md has the measured quality per budget). Set to None when :attr:`steps` is given (it does not
+    apply then), so a config with explicit steps has the same fields, and content hash, as before epochs existed."""
     batch_size: int = 8192
     """Chunks per step (over all embodiments)."""
     lr: float = 2e-4
@@ -136,9 +164,12 @@ class OmniSATConfig:
     """Device for fitting (``cuda`` where available); inference follows the tensors."""
 
     def group(self, name: str) -> GroupConfig:
+        """The group's settings resolved: ``num_ctrl`` an int, ``num_levels`` the codes per DoF (the control points
+        for a ``scalar_step`` group)."""
         g = self.groups.get(name, self.default_group)
         n = self.chunk_len if g.num_ctrl == "chunk_len" else g.num_ctrl or self.num_ctrl
-        return dataclasses.replace(g, num_ctrl=n, num_levels=g.num_levels or self.num_levels)
+        levels = n if g.scalar_step is not None else g.num_levels or self.num_levels
+        return dataclasses.replace(g, num_ctrl=n, num_levels=levels)
 
     def __post_init__(self) -> None:
         if self.num_levels < 1:
@@ -150,6 +181,16 @@ class OmniSATConfig:
                 )
             if g.num_levels is not None and g.num_levels < 1:
                 raise ValueError(f"group {name!r}: num_levels must be >= 1, got {g.num_levels}")
+            if g.scalar_step is not None and not g.scalar_step > 0:
+                raise ValueError(f"group {name!r}: scalar_step must be > 0 or None, got {g.scalar_step}")
+        if self.steps is None and self.epochs is None:
+            raise ValueError("set steps or epochs (the fit budget)")
+        if self.steps is not None and self.steps < 0:
+            raise ValueError(f"steps must be >= 0, got {self.steps}")
+        if self.epochs is not None and not self.epochs > 0:
+            raise ValueError(f"epochs must be > 0 or None, got {self.epochs}")
+        if self.steps is not None and self.epochs is not None:
+            object.__setattr__(self, "epochs", None)  # explicit steps win; see the field's docstring
         if self.order not in ("dof_major", "level_major"):
             raise ValueError(f"order must be 'dof_major' or 'level_major', got {self.order!r}")
         if self.symbol_map not in ("group", "group_level"):
@@ -166,7 +207,17 @@ class OmniSATConfig:
             raise ValueError("chunk lengths must be >= 2")
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Every field, except those added after format 1 while they hold the value that reproduces the earlier
+        behaviour (:data:`LEGACY_FIELDS`): a tokenizer saved before they existed keeps its content hash and loads."""
+        d = dataclasses.asdict(self)
+        for k, v in LEGACY_FIELDS.items():
+            if d.get(k, object()) == v:
+                del d[k]
+        for g in (*d["groups"].values(), d["default_group"]):
+            for k, v in GROUP_LEGACY_FIELDS.items():
+                if g.get(k, object()) == v:
+                    del g[k]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> OmniSATConfig:
@@ -174,7 +225,7 @@ class OmniSATConfig:
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"OmniSATConfig: unknown fields {sorted(unknown)}")
-        d = dict(d)
+        d = {**LEGACY_FIELDS, **d}
         if "groups" in d:
             d["groups"] = {k: GroupConfig(**v) for k, v in d["groups"].items()}
         if "default_group" in d:
@@ -185,13 +236,15 @@ class OmniSATConfig:
         return cls(**d)
 
 
-#: Named presets. ``paper`` is the paper's configuration applied literally; ``default`` is what
+#: Named presets. ``paper`` is the paper's configuration applied literally (residual VQ in every group);
+#: ``tiny`` the paper's groups small (tests, smoke runs); ``default`` is what
 #: :class:`OmniSATConfig` gives (chosen from benchmarks/results/tokenizers.json, see docs/tokenizer.md).
 PRESETS: dict[str, OmniSATConfig] = {
     "default": OmniSATConfig(),
     "paper": OmniSATConfig(
         num_ctrl=8,
         groups=_paper_groups(),
+        default_group=GroupConfig(),
         num_levels=8,
         residual_tol=None,
         encoder="mlp",
@@ -201,6 +254,7 @@ PRESETS: dict[str, OmniSATConfig] = {
     # Small and fast: tests, CPU smoke runs.
     "tiny": OmniSATConfig(
         groups=_paper_groups(),
+        default_group=GroupConfig(),
         residual_tol=None,
         num_ctrl=6,
         num_levels=4,

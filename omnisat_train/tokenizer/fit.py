@@ -25,9 +25,18 @@ from .bpe import CodeBPE
 from .config import OmniSATConfig
 from .layout import ActionLayout
 from .normalize import NormStats, RunningStats
+from .rvq import ResidualVQ
+from .threads import one_blas_thread
+
+#: Floor of an epoch budget in EMA steps: a small dataset (robosuite: 7k windows, one step per epoch at batch
+#: 8192) still gets enough updates for the codebooks to settle after the k-means init.
+MIN_EPOCH_STEPS = 50
 
 #: Chunks used per embodiment for the train/val numbers of the fit report.
 REPORT_CHUNKS = 20_000
+
+#: The quantizer that learns from the EMA steps (a KLT is fitted once, from the init sample).
+_TRAINED = ResidualVQ
 
 Tok = TypeVar("Tok")
 """The tokenizer being fitted (an ``OmniSATTokenizer``)."""
@@ -164,6 +173,7 @@ def _draw(
     }
 
 
+@one_blas_thread()
 def fit_tokenizer(
     datasets: Sequence[EmbodimentData],
     cfg: OmniSATConfig,
@@ -210,17 +220,18 @@ def fit_tokenizer(
         with torch.no_grad():
             for g, (ctrl, _) in items.items():
                 z = tok.encoders[g](ctrl)
-                tok.quantizers[g].kmeans_init(
-                    z, cfg.kmeans_iters, batch_items=max(1, int(len(z) * batch_share))
-                )
+                if isinstance(tok.quantizers[g], _TRAINED):
+                    tok.quantizers[g].kmeans_init(
+                        z, cfg.kmeans_iters, batch_items=max(1, int(len(z) * batch_share))
+                    )
+                else:  # the KLT: mean and components of the sampled control points
+                    tok.quantizers[g].fit(z)
 
         # 3. EMA codebook updates (+ AdamW on the encoder/decoder when learned).
-        steps = cfg.steps
-        if cfg.epochs is not None:
-            steps = math.ceil(
-                cfg.epochs * sum(s.num_windows(cfg.chunk_len) for s in train.values()) / cfg.batch_size
-            )
-        params = [p for m in (tok.encoders, tok.decoders) for p in m.parameters()]
+        steps, epochs, windows = fit_budget(cfg, sum(s.num_windows(cfg.chunk_len) for s in train.values()))
+        if not any(isinstance(q, _TRAINED) for q in tok.quantizers.values()) and not opt_params(tok):
+            steps = 0  # nothing learns from steps: scalar (KLT) quantizers with the identity encoder
+        params = opt_params(tok)
         opt = (
             torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
             if params
@@ -228,7 +239,8 @@ def fit_tokenizer(
         )
         tok.modules.train()
         history = []
-        bar = tqdm(range(steps), desc="fit OmniSAT", disable=not progress, dynamic_ncols=True)
+        # disable=None: off when stderr is not a terminal (logs, CI); the bar shows the ETA of the step budget.
+        bar = tqdm(range(steps), desc="fit OmniSAT", disable=None if progress else True, dynamic_ncols=True)
         for step in bar:
             t = lens[step % len(lens)]
             log_step = step % 10 == 0 or step == steps - 1
@@ -264,15 +276,30 @@ def fit_tokenizer(
         tok.bpe = CodeBPE.train(streams, tok.alphabet_size, cfg.bpe_vocab_size, cfg.bpe_min_frequency)
 
     # 5. The fit report: held-out numbers per embodiment, codebook usage, timings.
-    tok.fit_report = _report(tok, raw, splits, train, val, cfg, steps, history, time.perf_counter() - t0)
+    budget = {"steps": steps, "epochs": round(steps * cfg.batch_size / max(windows, 1), 3), "fit_windows": windows,
+              "budget": "steps" if cfg.steps is not None else f"{epochs:g} epochs, at least {MIN_EPOCH_STEPS} steps"}
+    tok.fit_report = _report(tok, raw, splits, train, val, cfg, budget, history, time.perf_counter() - t0)
     return tok
 
 
-def _report(tok, raw, splits, train, val, cfg, steps, history, seconds) -> dict[str, Any]:
+def fit_budget(cfg: OmniSATConfig, windows: int) -> tuple[int, float, int]:
+    """``(steps, epochs asked, windows)``: ``cfg.steps`` when set, else ``cfg.epochs`` passes over the ``windows``
+    stride-1 training windows at ``cfg.batch_size`` per step, at least :data:`MIN_EPOCH_STEPS`."""
+    if cfg.steps is not None:
+        return cfg.steps, cfg.steps * cfg.batch_size / max(windows, 1), windows
+    return max(MIN_EPOCH_STEPS, math.ceil(cfg.epochs * windows / cfg.batch_size)), cfg.epochs, windows
+
+
+def opt_params(tok: Any) -> list[torch.nn.Parameter]:
+    """The parameters AdamW trains (learned encoders / decoders; none with the identity encoder)."""
+    return [p for m in (tok.encoders, tok.decoders) for p in m.parameters()]
+
+
+def _report(tok, raw, splits, train, val, cfg, budget, history, seconds) -> dict[str, Any]:
     t = cfg.chunk_len
     report: dict[str, Any] = {
         "fit_seconds": round(seconds, 2),
-        "steps": steps,
+        **budget,
         "loss_history": history,
         "embodiments": {},
     }

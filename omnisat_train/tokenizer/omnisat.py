@@ -1,4 +1,7 @@
-"""The OmniSAT action tokenizer: normalize -> B-spline control points -> part-group residual VQ -> BPE.
+"""The OmniSAT action tokenizer: normalize -> B-spline control points -> part-group quantizer -> BPE.
+
+The quantizer of a group is the paper's residual VQ (``rvq.py``) or, with ``GroupConfig.scalar_step``, a KLT of the
+control points with uniform scalar quantization (``klt.py``), the BPE then coding its symbols at a variable rate.
 
 >>> tok = OmniSATTokenizer.fit(episodes, ActionLayout.single_arm(7), OmniSATConfig(), embodiment="panda")
 >>> ids = tok.encode(chunks, embodiment="panda")           # list[list[int]], ids in [0, tok.vocab_size)
@@ -39,12 +42,14 @@ from .bspline import BSpline
 from .config import OmniSATConfig
 from .fit import EmbodimentData, fit_tokenizer
 from .grammar import PacketGrammar
+from .klt import ScalarKLT
 from .layout import ActionLayout
 from .normalize import NormStats
 from .omnisat_files import OmniSATFilesMixin
 from .omnisat_metrics import OmniSATMetricsMixin
 from .rvq import ResidualVQ
 from .stream import CodeStream, symbol_offsets
+from .threads import one_blas_thread
 
 
 class ResidualMLP(nn.Module):
@@ -91,14 +96,18 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
             self.splines[g] = BSpline(
                 gc.num_ctrl, gc.degree, config.ridge, resample_short=config.resample_short
             )
-            quantizers[g] = ResidualVQ(
-                gc.num_ctrl,
-                gc.codebook_size,
-                gc.num_levels,
-                decay=config.ema_decay,
-                dead_code_threshold=config.dead_code_threshold,
-                layer_dropout=config.layer_dropout,
-                residual_tol=config.residual_tol,
+            quantizers[g] = (
+                ScalarKLT(gc.num_ctrl, gc.codebook_size, gc.scalar_step)
+                if gc.scalar_step is not None
+                else ResidualVQ(
+                    gc.num_ctrl,
+                    gc.codebook_size,
+                    gc.num_levels,
+                    decay=config.ema_decay,
+                    dead_code_threshold=config.dead_code_threshold,
+                    layer_dropout=config.layer_dropout,
+                    residual_tol=config.residual_tol,
+                )
             )
             make = (
                 (lambda n: ResidualMLP(n, config.encoder_hidden))
@@ -175,7 +184,7 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
 
     @property
     def device(self) -> torch.device:
-        return self.quantizers[self.group_names[0]].codebooks.device
+        return next(self.modules.buffers()).device
 
     # -- the pipeline, stage by stage -----------------------------------------------------------------------
     def encodable_range(self, embodiment: str | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -261,6 +270,7 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
         return x
 
     # -- public encode / decode -----------------------------------------------------------------------------
+    @one_blas_thread()
     def _encode_codes(
         self, chunks: ChunkInput, emb: str, clip: bool
     ) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -298,6 +308,7 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
         emb = self._embodiment(embodiment)
         return self.bpe.encode(self.codes_to_symbols(self._encode_codes(chunks, emb, clip)[0], emb))
 
+    @one_blas_thread()
     def decode(
         self,
         ids: Sequence[Sequence[int]],

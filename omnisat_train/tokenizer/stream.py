@@ -19,11 +19,23 @@ from .layout import ActionLayout
 
 
 def symbol_offsets(groups: Sequence[str], config: OmniSATConfig) -> tuple[dict[tuple[str, int], int], int]:
-    """``({(group, level): first symbol of its range}, alphabet size)`` for ``groups`` in this order."""
+    """``({(group, level): first symbol of its range}, alphabet size)`` for ``groups`` in this order.
+
+    Groups with the scalar (KLT) quantizer and the same number of symbols share one range: their symbols are
+    integers (a multiple of the step), the same integer meaning the same thing in each, so position and rotation
+    share BPE merges and the alphabet stays small enough to leave the vocabulary room for merges."""
     offsets: dict[tuple[str, int], int] = {}
     off = 0
+    scalar: dict[int, int] = {}  # number of symbols -> first symbol of the shared range
     for g in groups:
         size = config.group(g).codebook_size
+        if config.group(g).scalar_step is not None:
+            if size not in scalar:
+                scalar[size] = off
+                off += size
+            for lvl in range(config.group(g).num_levels):
+                offsets[(g, lvl)] = scalar[size]
+            continue
         for lvl in range(config.group(g).num_levels):
             offsets[(g, lvl)] = off
             if config.symbol_map == "group_level":

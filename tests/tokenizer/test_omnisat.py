@@ -237,10 +237,17 @@ def test_config_round_trip():
     grip = cfg.group("gripper")
     assert (cfg.num_ctrl, cfg.num_levels, cfg.residual_tol, cfg.encoder) == (8, 8, None, "mlp")
     assert (grip.num_ctrl, grip.num_levels, grip.codebook_size, grip.degree) == (8, 8, 64, 0)
-    # The defaults picked from the benchmark (docs/tokenizer.md): gripper one segment per step, one level.
+    # The defaults picked from the benchmark (docs/tokenizer.md): position / rotation (and unlisted groups) KLT +
+    # scalar quantization at N20, step 0.1, 512 symbols; gripper unchanged (one segment per step, one level, RVQ);
+    # the fit budget in epochs.
     d = OmniSATConfig()
-    assert (d.num_ctrl, d.num_levels, d.residual_tol) == (12, 8, 0.04)
+    for g in ("position", "rotation", "fingers"):
+        gc = d.group(g)
+        assert (gc.num_ctrl, gc.num_levels, gc.codebook_size, gc.scalar_step, gc.degree) == (20, 20, 512, 0.1, 3)
     assert (d.group("gripper").num_ctrl, d.group("gripper").num_levels) == (d.chunk_len, 1)
+    assert (d.group("gripper").scalar_step, d.group("gripper").codebook_size, d.residual_tol) == (None, 64, 0.04)
+    assert (d.steps, d.epochs) == (None, 2.0)
+    assert cfg.group("fingers").scalar_step is None and preset("tiny").group("fingers").scalar_step is None
     with pytest.raises(ValueError, match="unknown fields"):
         OmniSATConfig.from_dict({"bogus": 1})
     with pytest.raises(ValueError, match="unknown OmniSAT preset"):

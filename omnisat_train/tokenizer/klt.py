@@ -1,0 +1,96 @@
+"""The ``klt`` quantizer of a part group: KLT of the control points, uniform scalar quantization, BPE as entropy coder.
+
+Why: the fixed-rate residual VQ saturates. Each 256-code level over a 12-30-dimensional control-point vector buys
+little, so N16/N20/N30 at 8 levels all ended near the same held-out error although their spline fit floors differ
+5x (docs/tokenizer.md). Scalar rounding of decorrelated coefficients keeps paying for detail as the step shrinks,
+and the BPE that follows turns the many near-zero components into runs of one symbol: a variable rate from one knob.
+
+An item is one DoF's vector of N control points (as for the residual VQ, so a group's DoFs share the transform and
+the symbols, across embodiments). ``fit`` computes the mean and the eigenvectors of the items' covariance (the KLT,
+components by descending variance); ``encode`` rotates, divides by ``step`` and rounds: code
+``round(c_k / step) + K // 2`` clipped to ``[0, K)``, one code per component, component 0 (the largest) first.
+``decode`` inverts it; a missing code (-1) contributes nothing (its component decodes to the mean).
+
+The arithmetic is float64 numpy on the CPU: a row's codes do not depend on the other rows of the batch (rounding at
+a float32 tie could otherwise flip with the BLAS blocking), and the ``[M, N] x [N, N]`` products are tiny.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from .rvq import ResidualVQ
+
+
+class ScalarKLT(nn.Module):
+    """KLT + uniform scalar quantization of ``dim``-dimensional items into ``dim`` codes of ``num_symbols`` each."""
+
+    def __init__(self, dim: int, num_symbols: int, step: float) -> None:
+        super().__init__()
+        if not step > 0:
+            raise ValueError(f"ScalarKLT: step must be > 0, got {step}")
+        if num_symbols < 2:
+            raise ValueError(f"ScalarKLT: num_symbols must be >= 2, got {num_symbols}")
+        self.dim, self.num_symbols, self.step = dim, num_symbols, float(step)
+        self.num_levels = dim  # codes per item, the name the code stream and the metrics read
+        self.codebook_size = num_symbols
+        self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
+        self.register_buffer("basis", torch.eye(dim, dtype=torch.float64))
+        self.register_buffer("initialized", torch.tensor(False))
+
+    # -- fitting --------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def fit(self, x: torch.Tensor) -> None:
+        """Mean and KLT basis from items ``[M, dim]`` (the training control points)."""
+        _check_finite(x, "ScalarKLT.fit")
+        if len(x) < 2:
+            raise ValueError(f"ScalarKLT.fit: {len(x)} items; at least 2 are needed")
+        xs = x.detach().cpu().double().numpy()
+        mean = xs.mean(0)
+        cov = np.cov((xs - mean).T).reshape(self.dim, self.dim)
+        w, v = np.linalg.eigh(cov)
+        v = v[:, np.argsort(-w, kind="stable")]
+        # Deterministic signs: the largest-magnitude entry of every component is positive.
+        v = v * np.where(v[np.abs(v).argmax(0), np.arange(self.dim)] < 0, -1.0, 1.0)[None]
+        self.mean.copy_(torch.from_numpy(mean))
+        self.basis.copy_(torch.from_numpy(np.ascontiguousarray(v)))
+        self.initialized.fill_(True)
+
+    # -- inference ------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """``[M, dim]`` -> codes ``[M, dim]`` int64 in ``[0, num_symbols)``."""
+        _check_finite(x, "ScalarKLT.encode")
+        coef = (x.detach().cpu().double().numpy() - self.mean.cpu().numpy()) @ self.basis.cpu().numpy()
+        half = self.num_symbols // 2
+        q = np.clip(np.rint(coef / self.step) + half, 0, self.num_symbols - 1).astype(np.int64)
+        return torch.from_numpy(q).to(x.device)
+
+    def decode(self, codes: torch.Tensor) -> torch.Tensor:
+        """Codes ``[M, l]`` with ``l <= dim`` (-1 = missing: contributes 0) -> items ``[M, dim]`` (float32)."""
+        if codes.shape[1] > self.dim:
+            raise ValueError(f"{codes.shape[1]} codes given, the quantizer has {self.dim} components")
+        c = codes.detach().cpu().numpy()
+        coef = np.zeros((len(c), self.dim))
+        coef[:, : c.shape[1]] = np.where(c >= 0, (c - self.num_symbols // 2) * self.step, 0.0)
+        out = coef @ self.basis.cpu().numpy().T + self.mean.cpu().numpy()
+        return torch.from_numpy(out.astype(np.float32)).to(codes.device)
+
+    @torch.no_grad()
+    def usage(self, codes: torch.Tensor) -> list[dict[str, float]]:
+        """Per component: fraction of symbols used and perplexity (as :meth:`ResidualVQ.usage` per level)."""
+        return ResidualVQ.usage(self, codes)
+
+    def forward(self, x: torch.Tensor, with_dropped: bool = True) -> dict[str, torch.Tensor]:
+        """The quantization as the fit's loss sees it (straight-through; nothing here learns)."""
+        codes = self.encode(x)
+        q = self.decode(codes).to(x.dtype)
+        st = x + (q - x).detach()
+        return {"quantized": st, "dropped": st, "codes": codes, "commit_loss": torch.mean((x - q) ** 2)}
+
+
+def _check_finite(x: torch.Tensor, where: str) -> None:
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{where}: non-finite input")

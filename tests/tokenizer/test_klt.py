@@ -1,0 +1,129 @@
+"""The KLT + scalar-quantization group quantizer, the epoch fit budget and loading files of the earlier format."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from omnisat_train.tokenizer import fit as fit_module
+from omnisat_train.tokenizer.config import GroupConfig, OmniSATConfig, preset
+from omnisat_train.tokenizer.fit import MIN_EPOCH_STEPS, fit_budget
+from omnisat_train.tokenizer.klt import ScalarKLT
+from omnisat_train.tokenizer.layout import ActionLayout
+from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
+
+
+def _klt_cfg(step: float, **kw) -> OmniSATConfig:
+    tiny = preset("tiny")
+    groups = {
+        "position": GroupConfig(512, 3, num_ctrl=10, scalar_step=step),
+        "rotation": GroupConfig(512, 3, num_ctrl=10, scalar_step=step),
+        "gripper": tiny.groups["gripper"],
+    }
+    return dataclasses.replace(tiny, groups=groups, bpe_vocab_size=2048, **kw)
+
+
+@pytest.fixture(scope="module")
+def klt_tok(panda_episodes):
+    return OmniSATTokenizer.fit(
+        panda_episodes, ActionLayout.single_arm(7), _klt_cfg(0.05), embodiment="panda", progress=False
+    )
+
+
+def test_scalar_klt_roundtrip_error_is_bounded_by_the_step():
+    rng = np.random.default_rng(0)
+    x = torch.from_numpy(rng.normal(size=(500, 8)) @ rng.normal(size=(8, 8))).float()
+    q = ScalarKLT(8, 4096, 0.01)
+    q.fit(x)
+    basis = q.basis.numpy()
+    np.testing.assert_allclose(basis.T @ basis, np.eye(8), atol=1e-10)
+    var = ((x.double().numpy() - q.mean.numpy()) @ basis).var(0)
+    assert (np.diff(var) <= 1e-9).all(), "components by descending variance"
+    codes = q.encode(x)
+    assert codes.shape == (500, 8) and int(codes.min()) >= 0 and int(codes.max()) < 4096
+    # Orthonormal basis: the error of each item is at most half a step per component.
+    err = torch.linalg.vector_norm(q.decode(codes) - x, dim=1)
+    assert float(err.max()) <= 0.5 * 0.01 * np.sqrt(8) + 1e-5
+    # A missing code decodes its component to the mean (contributes nothing).
+    partial = q.decode(codes[:, :3])
+    full_3 = q.decode(torch.cat([codes[:, :3], torch.full((500, 5), 4096 // 2)], 1))
+    torch.testing.assert_close(partial, full_3)
+    with pytest.raises(ValueError, match="non-finite"):
+        q.encode(torch.full((1, 8), float("nan")))
+
+
+def test_klt_tokenizer_round_trips_and_its_rate_follows_the_step(panda_episodes, panda_chunks, klt_tok):
+    ids = klt_tok.encode(panda_chunks, "panda")
+    assert klt_tok.codes_per_chunk("panda") == 6 * 10 + 4  # 6 DoFs x 10 components + the tiny gripper's 4 levels
+    x = klt_tok.decode(ids, 30, "panda")
+    rng = np.percentile(np.concatenate(panda_episodes), 99, 0) - np.percentile(np.concatenate(panda_episodes), 1, 0)
+    rel = np.abs(x - panda_chunks)[..., :6].mean() / rng[:6].mean()
+    assert rel < 0.05, rel
+    # Each chunk alone encodes like in the batch.
+    assert [klt_tok.encode(c[None], "panda")[0] for c in panda_chunks[:5]] == ids[:5]
+    # A coarser step: fewer tokens, larger error.
+    coarse = OmniSATTokenizer.fit(
+        panda_episodes, ActionLayout.single_arm(7), _klt_cfg(0.2), embodiment="panda", progress=False
+    )
+    ids_c = coarse.encode(panda_chunks, "panda")
+    assert np.mean([len(i) for i in ids_c]) < np.mean([len(i) for i in ids])
+    assert np.abs(coarse.decode(ids_c, 30, "panda") - panda_chunks).mean() > np.abs(x - panda_chunks).mean()
+
+
+def test_klt_grammar_allows_only_valid_packets(klt_tok, panda_chunks):
+    """Constrained sampling from the grammar: every packet decodes strictly, with the group's symbols in place."""
+    g = klt_tok.packet_grammar("panda")
+    for ids in klt_tok.encode(panda_chunks[:5], "panda"):
+        assert g.check(ids)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        pos, ids = 0, []
+        while pos < g.length:
+            tok = int(rng.choice(np.flatnonzero(g.allowed[pos])))
+            ids.append(tok)
+            pos += int(g.token_lengths[tok])
+        assert g.check(ids)
+        klt_tok.decode([ids], 30, "panda")  # strict: raises on any malformed packet
+
+
+def test_klt_tokenizer_saves_and_loads(klt_tok, panda_chunks, tmp_path):
+    klt_tok.save_pretrained(tmp_path / "tok")
+    loaded = OmniSATTokenizer.from_pretrained(tmp_path / "tok")
+    assert loaded.content_hash == klt_tok.content_hash
+    assert loaded.encode(panda_chunks, "panda") == klt_tok.encode(panda_chunks, "panda")
+
+
+def test_configs_keep_the_dict_and_hash_of_the_earlier_format(panda_tok, panda_chunks, tmp_path):
+    """``scalar_step`` (added later) is left out of a saved group while None, and explicit ``steps`` drop ``epochs``,
+    so an RVQ config with steps has the dict, hence the content hash, it had before they existed."""
+    d = panda_tok.config.to_dict()
+    assert all("scalar_step" not in g for g in d["groups"].values()) and "scalar_step" not in d["default_group"]
+    assert d["steps"] == 30 and d["epochs"] is None
+    panda_tok.save_pretrained(tmp_path / "tok")
+    loaded = OmniSATTokenizer.from_pretrained(tmp_path / "tok")
+    assert loaded.content_hash == panda_tok.content_hash
+    assert loaded.config.groups["position"].scalar_step is None
+    assert loaded.encode(panda_chunks, "panda") == panda_tok.encode(panda_chunks, "panda")
+
+
+def test_fit_budget_scales_with_the_data():
+    cfg = OmniSATConfig(batch_size=1000, epochs=2.0)
+    assert fit_budget(cfg, 1_000_000) == (2000, 2.0, 1_000_000)
+    assert fit_budget(cfg, 1_000)[0] == MIN_EPOCH_STEPS  # the floor
+    explicit = dataclasses.replace(cfg, steps=7)
+    assert explicit.epochs is None and fit_budget(explicit, 100_000)[0] == 7  # explicit steps win
+    with pytest.raises(ValueError, match="set steps or epochs"):
+        OmniSATConfig(steps=None, epochs=None)
+    with pytest.raises(ValueError, match="scalar_step"):
+        OmniSATConfig(groups={"position": GroupConfig(scalar_step=0.0)})
+
+
+def test_fit_report_records_the_budget(panda_episodes, monkeypatch):
+    monkeypatch.setattr(fit_module, "MIN_EPOCH_STEPS", 3)  # a short fit; the floor itself is tested above
+    cfg = dataclasses.replace(preset("tiny"), steps=None, epochs=0.5)
+    tok = OmniSATTokenizer.fit(panda_episodes, ActionLayout.single_arm(7), cfg, embodiment="panda", progress=False)
+    rep = tok.fit_report
+    assert rep["steps"] == fit_budget(cfg, rep["fit_windows"])[0] >= 3
+    assert rep["budget"].startswith("0.5 epochs") and rep["epochs"] > 0
+    assert len(rep["loss_history"]) >= 1
