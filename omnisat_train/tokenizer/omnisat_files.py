@@ -27,7 +27,7 @@ from safetensors.torch import save_file
 from ..atomic import atomic_directory
 from .artifacts import malformed, read_json, read_optional_json, read_safetensors, read_text
 from .bpe import CodeBPE
-from .config import OmniSATConfig
+from .config import LEGACY_FIELDS, OmniSATConfig
 from .layout import ActionLayout
 from .normalize import NormStats
 
@@ -124,7 +124,8 @@ class OmniSATFilesMixin:
         with malformed(cfg_file, "tokenizer config"):
             # Every field is stored: one missing means another version wrote the file, and today's default for it
             # could change the ids (and the content hash would not match). Say so instead of a hash mismatch.
-            missing_fields = sorted({f.name for f in dataclasses.fields(OmniSATConfig)} - set(cfg["config"]))
+            known = set(cfg["config"]) | set(LEGACY_FIELDS)  # a later field absent: its earlier behaviour
+            missing_fields = sorted({f.name for f in dataclasses.fields(OmniSATConfig)} - known)
         if missing_fields:
             raise ValueError(
                 f"{path}: tokenizer_config.json lacks config fields {missing_fields} (written by another version "
