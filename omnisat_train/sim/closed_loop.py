@@ -152,7 +152,9 @@ def run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLoo
                 for i in range(len(envs)):
                     if done[i]:
                         continue
-                    obs[i], ok[i], done[i] = envs[i].step(plans[i].pop(0))
+                    action = plans[i].pop(0)
+                    look = record[i] or (adapter.view and not plans[i])  # the next re-plan needs the frame
+                    obs[i], ok[i], done[i] = envs[i].step(action, render=bool(look))
                     steps_total += 1
                     if record[i]:
                         frames[i].append(obs[i].image)

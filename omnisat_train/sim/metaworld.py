@@ -88,9 +88,11 @@ class MetaWorldTask:
         self.steps = 0
         self._raw: np.ndarray | None = None
 
-    def _observe(self, raw: np.ndarray) -> Observation:
-        self.renderer.update_scene(self.env.data, camera=self.camera)
-        image = np.ascontiguousarray(self.renderer.render()[::-1])
+    def _observe(self, raw: np.ndarray, render: bool = True) -> Observation:
+        image = np.zeros((0, 0, 3), np.uint8)
+        if render:  # ~10 ms a frame: a closed loop renders only where the policy looks (or a video records)
+            self.renderer.update_scene(self.env.data, camera=self.camera)
+            image = np.ascontiguousarray(self.renderer.render()[::-1])
         self._raw = raw
         return Observation(image=image, state=raw[list(STATE_DIMS)].astype(np.float32), raw=raw)
 
@@ -101,15 +103,16 @@ class MetaWorldTask:
         self.steps = 0
         return self._observe(raw)
 
-    def step(self, action: np.ndarray) -> tuple[Observation, bool, bool]:
-        """``(observation, success, done)``; ``done`` when the task succeeded or ``max_steps`` ran out."""
+    def step(self, action: np.ndarray, *, render: bool = True) -> tuple[Observation, bool, bool]:
+        """``(observation, success, done)``; ``done`` when the task succeeded or ``max_steps`` ran out.
+        ``render=False`` leaves the observation's image empty (``[0, 0, 3]``)."""
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (ACTION_DIM,) or not np.isfinite(a).all():
             raise ValueError(f"action must be {ACTION_DIM} finite values, got {a!r}")
         raw, _, _, _, info = self.env.step(np.clip(a, -1.0, 1.0))
         self.steps += 1
         success = bool(info["success"])
-        return self._observe(raw), success, success or self.steps >= self.max_steps
+        return self._observe(raw, render), success, success or self.steps >= self.max_steps
 
     def expert_action(self) -> np.ndarray:
         """The scripted expert's action for the current observation."""

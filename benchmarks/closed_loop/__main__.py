@@ -1,0 +1,136 @@
+"""Closed-loop Meta-World benchmark: the same demos, model, loop and budget for every action tokenizer.
+
+    python -m benchmarks.closed_loop                       # full CPU run (see --help for the budget knobs)
+    python -m benchmarks.closed_loop --quick               # plumbing only: a few steps, 2 episodes
+
+For each tokenizer (and seed): build the shards (cached under ``--work``), train the ``metaworld_cpu`` recipe for
+``--steps`` with a checkpoint every ``--every`` steps, run every checkpoint in closed loop on ``--eval-episodes``
+unseen seeded layouts per task; plus the calibration baseline (an MLP behaviour-cloning policy on the same
+observations, ``bc.py``). Writes ``closed_loop.{json,md}`` and ``closed_loop_success.png`` (success vs training
+wall-clock per task and tokenizer) to ``--out``, and the last checkpoint's rollout GIFs to ``--out/closed_loop_videos``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.common import RESULTS, RunInfo, pyplot, save_figure, write_results
+
+
+def _args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.closed_loop", description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="a few steps and 2 episodes: checks the plumbing only")
+    p.add_argument("--tokenizers", default="omnisat,omnisat_paper,fast,beast,binning")
+    p.add_argument("--seeds", default="0", help="training seeds, comma-separated")
+    p.add_argument("--tasks", default="reach-v3,push-v3,pick-place-v3")
+    p.add_argument("--demos", type=int, default=100, help="expert episodes per task")
+    p.add_argument("--steps", type=int, default=1500, help="optimizer steps per run")
+    p.add_argument("--every", type=int, default=500, help="checkpoint (and closed-loop eval) every N steps")
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--execute-steps", type=int, default=8)
+    p.add_argument("--no-images", action="store_true", help="state-only observations (what vision adds)")
+    p.add_argument("--no-bc", action="store_true", help="skip the MLP behaviour-cloning baseline")
+    p.add_argument("--work", default=None, help="cache of demos / shards / runs (default runs/closed_loop)")
+    p.add_argument("--out", default=str(RESULTS))
+    p.add_argument("--name", default=None, help="result file stem (default closed_loop, closed_loop_quick)")
+    return p.parse_args(argv)
+
+
+def _table(cells: list[Any], bc: dict[str, float] | None, tasks: list[str]) -> str:
+    head = "| policy | seed | steps | train s | " + " | ".join(tasks) + " | mean | tokens/chunk | ms/chunk |"
+    rows = [head, "|" + "---|" * (len(tasks) + 7)]
+    for c in cells:
+        for step, secs, succ, det in zip(c.steps, c.train_seconds, c.success, c.details):
+            ms = np.mean([t["chunk_latency_ms_per_chunk"] for t in det["tasks"].values()])
+            rows.append(f"| {c.tokenizer} | {c.seed} | {step} | {secs:.0f} | "
+                        + " | ".join(f"{succ[t]:.2f}" for t in tasks)
+                        + f" | {np.mean(list(succ.values())):.2f} | {c.tokens_per_chunk:.1f} | {ms:.1f} |")  # fmt: skip
+    if bc is not None:
+        rows.append("| MLP BC (calibration) | 0 | - | - | " + " | ".join(f"{bc[t]:.2f}" for t in tasks)
+                    + f" | {np.mean([bc[t] for t in tasks]):.2f} | - | - |")  # fmt: skip
+    return "\n".join(rows)
+
+
+def _plot(cells: list[Any], tasks: list[str], path: Path) -> None:
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for c in cells:
+            ax.plot(c.train_seconds, [s[task] for s in c.success], marker="o", label=f"{c.tokenizer} s{c.seed}")
+        ax.set_title(task)
+        ax.set_xlabel("training wall-clock (s)")
+        ax.set_ylim(-0.05, 1.05)
+    axes[0][0].set_ylabel("success rate")
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    from threadpoolctl import threadpool_limits
+
+    from benchmarks.closed_loop.bc import BCPolicy
+    from benchmarks.closed_loop.run import run_cell
+    from omnisat_train.data.spec_episodes import read_spec_episodes
+    from omnisat_train.episodes.episode import Episode
+    from omnisat_train.sim.closed_loop import ClosedLoopConfig, evaluate_closed_loop
+    from omnisat_train.sim.demos import CAMERA_KEY, EMBODIMENT
+    from omnisat_train.sim.pipeline import SimDataConfig, build_sim_data, embodiment_spec
+
+    a = _args(argv)
+    info = RunInfo.start()
+    tasks = a.tasks.split(",")
+    if a.quick:
+        a.demos, a.steps, a.every, a.eval_episodes = min(a.demos, 3), min(a.steps, 2), min(a.every, 2), 2
+    work = Path(a.work or (tempfile.mkdtemp(prefix="closed_loop_") if a.quick else "runs/closed_loop"))
+    out = Path(a.out)
+    data_cfg = SimDataConfig(tasks=tuple(tasks), episodes_per_task=a.demos, use_images=not a.no_images,
+                             vq_epochs=1 if a.quick else SimDataConfig.vq_epochs)  # fmt: skip
+    loop_cfg = ClosedLoopConfig(tasks=tuple(tasks), episodes=a.eval_episodes, execute_steps=a.execute_steps,
+                                max_steps=40 if a.quick else ClosedLoopConfig.max_steps,
+                                videos_per_task=1 if a.quick else 2)  # fmt: skip
+    videos = out / ("closed_loop_quick_videos" if a.quick else "closed_loop_videos")
+    cells, t0 = [], time.perf_counter()
+    with threadpool_limits(1, "blas"):  # numpy's BLAS threads fight torch's on small machines
+        for tok in a.tokenizers.split(","):
+            artifacts = build_sim_data(work, data_cfg, tokenizer=tok, progress=not a.quick)
+            for seed in (int(s) for s in a.seeds.split(",")):
+                cells.append(run_cell(artifacts, loop_cfg, tokenizer=tok, seed=seed, steps=a.steps, every=a.every,
+                                      run_root=work / "runs", quick=a.quick, video_dir=videos / tok))  # fmt: skip
+        bc = None
+        if not a.no_bc:
+            spec = embodiment_spec(work / "demos", data_cfg)
+            eps = [e for e in read_spec_episodes(spec) if isinstance(e, Episode)]
+            policy = BCPolicy(eps, horizon=data_cfg.chunk_steps, stride=data_cfg.keyframe_stride_steps,
+                              view=CAMERA_KEY.format(data_cfg.camera), embodiment=EMBODIMENT,
+                              use_images=data_cfg.use_images, epochs=2 if a.quick else 60)  # fmt: skip
+            report = evaluate_closed_loop(policy, loop_cfg, embodiment=EMBODIMENT, progress=False)
+            bc = {t: r.success_rate for t, r in report.tasks.items()}
+    result = {
+        **info.metadata(),
+        "quick": a.quick,
+        "data": dataclasses.asdict(data_cfg),
+        "loop": dataclasses.asdict(loop_cfg),
+        "steps": a.steps,
+        "cells": [dataclasses.asdict(c) for c in cells],
+        "bc": bc,
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+    name = a.name or ("closed_loop_quick" if a.quick else "closed_loop")
+    write_results(out, name, result, _table(cells, bc, tasks))
+    _plot(cells, tasks, out / f"{name}_success.png")
+    print(_table(cells, bc, tasks))
+    print(json.dumps({"seconds": result["seconds"], "out": str(out)}))
+    return result
+
+
+if __name__ == "__main__":
+    main()
