@@ -156,6 +156,14 @@ class BSpline:
         rows = np.ascontiguousarray(y.transpose(0, 2, 1), dtype=np.float64).reshape(b * d, t)
         return (rows @ proj_t).reshape(b, d, self.num_ctrl)
 
+    def evaluate_np(self, ctrl: np.ndarray, horizon: int) -> np.ndarray:
+        """:meth:`evaluate` in numpy for the CPU decode: ``[B, D, N]`` float32 -> ``[B, horizon, D]`` float32 (one
+        2-D GEMM; no torch kernel between the decode's numpy steps)."""
+        b, d, n = ctrl.shape
+        basis = self._get("B", int(horizon), torch.device("cpu"), torch.float32).numpy()  # [H, N]
+        out = ctrl.reshape(b * d, n).astype(np.float32, copy=False) @ basis.T
+        return out.reshape(b, d, int(horizon)).transpose(0, 2, 1)
+
     def evaluate(self, ctrl: torch.Tensor, horizon: int) -> torch.Tensor:
         """``[B, D, N]`` control points -> ``[B, horizon, D]`` trajectories (any horizon >= 1)."""
         if ctrl.ndim != 3 or ctrl.shape[-1] != self.num_ctrl:

@@ -62,21 +62,28 @@ class ScalarKLT(nn.Module):
     @torch.no_grad()
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """``[M, dim]`` -> codes ``[M, dim]`` int64 in ``[0, num_symbols)``."""
-        _check_finite(x, "ScalarKLT.encode")
-        coef = (x.detach().cpu().double().numpy() - self.mean.cpu().numpy()) @ self.basis.cpu().numpy()
+        # numpy throughout: a torch op (isfinite, a dtype cast) between the numpy BLAS calls of the CPU encode left
+        # torch's OpenMP workers spinning on the loaded machine (0.37 s of a 0.42 s encode of 4096 chunks, measured).
+        xs = x.detach().cpu().numpy().astype(np.float64)
+        if not np.isfinite(xs).all():
+            raise ValueError("ScalarKLT.encode: non-finite input")
+        coef = (xs - self.mean.cpu().numpy()) @ self.basis.cpu().numpy()
         half = self.num_symbols // 2
         q = np.clip(np.rint(coef / self.step) + half, 0, self.num_symbols - 1).astype(np.int64)
         return torch.from_numpy(q).to(x.device)
 
     def decode(self, codes: torch.Tensor) -> torch.Tensor:
         """Codes ``[M, l]`` with ``l <= dim`` (-1 = missing: contributes 0) -> items ``[M, dim]`` (float32)."""
-        if codes.shape[1] > self.dim:
-            raise ValueError(f"{codes.shape[1]} codes given, the quantizer has {self.dim} components")
-        c = codes.detach().cpu().numpy()
+        return torch.from_numpy(self.decode_np(codes.detach().cpu().numpy())).to(codes.device)
+
+    def decode_np(self, c: np.ndarray) -> np.ndarray:
+        """:meth:`decode` on a numpy ``[M, l]`` int array -> ``[M, dim]`` float32."""
+        if c.shape[1] > self.dim:
+            raise ValueError(f"{c.shape[1]} codes given, the quantizer has {self.dim} components")
         coef = np.zeros((len(c), self.dim))
         coef[:, : c.shape[1]] = np.where(c >= 0, (c - self.num_symbols // 2) * self.step, 0.0)
         out = coef @ self.basis.cpu().numpy().T + self.mean.cpu().numpy()
-        return torch.from_numpy(out.astype(np.float32)).to(codes.device)
+        return out.astype(np.float32)
 
     @torch.no_grad()
     def usage(self, codes: torch.Tensor) -> list[dict[str, float]]:

@@ -260,13 +260,25 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
         """Stream-ordered codes ``[B, S]`` (-1 = missing) -> normalized ``[B, horizon, D]``."""
         lay, stream = self.layouts[embodiment], self._streams[embodiment]
         b = len(codes)
+        if self.device.type == "cpu" and self.config.encoder == "identity":
+            # numpy end to end on CPU: the torch gather / sum / einsum kernels between numpy steps took ~70% of the
+            # decode on the loaded 2-core machine.
+            xn = np.zeros((b, horizon, lay.dim), dtype=np.float32)
+            for g, dims in lay.groups.items():
+                c = codes[:, stream.index[g]].reshape(b * len(dims), -1)
+                ctrl = self.quantizers[g].decode_np(c).reshape(b, len(dims), -1)
+                xn[:, :, list(dims)] = self.splines[g].evaluate_np(ctrl, horizon)
+            return torch.from_numpy(xn)
         x = torch.zeros(b, horizon, lay.dim, device=self.device)
-        codes_t = torch.from_numpy(codes).to(self.device)
         for g, dims in lay.groups.items():
-            c = codes_t[:, torch.from_numpy(stream.index[g]).to(self.device)]  # [B, |g|, L]
+            # The gather in numpy and a slice assignment where the dims are a range: torch indexing kernels between
+            # the numpy steps cost more than the decode itself on the loaded CPU (see _take_dims).
+            c = torch.from_numpy(np.ascontiguousarray(codes[:, stream.index[g]])).to(self.device)  # [B, |g|, L]
             z = self.quantizers[g].decode(c.reshape(b * len(dims), -1))
             ctrl = self.decoders[g](z).reshape(b, len(dims), -1)
-            x[:, :, list(dims)] = self.splines[g].evaluate(ctrl, horizon)
+            lo, hi = dims[0], dims[-1] + 1
+            where = slice(lo, hi) if list(dims) == list(range(lo, hi)) else list(dims)
+            x[:, :, where] = self.splines[g].evaluate(ctrl, horizon)
         return x
 
     # -- public encode / decode -----------------------------------------------------------------------------

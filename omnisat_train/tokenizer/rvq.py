@@ -232,6 +232,16 @@ class ResidualVQ(nn.Module):
         idx = torch.where(codes >= 0, codes + offsets, n_lvl * self.codebook_size)
         return flat[idx].sum(1)
 
+    def decode_np(self, codes: np.ndarray) -> np.ndarray:
+        """:meth:`decode` in numpy (CPU decode): codes ``[M, l]`` (-1 = missing) -> ``[M, dim]`` float32."""
+        n_lvl = codes.shape[1]
+        if n_lvl > self.num_levels:
+            raise ValueError(f"{n_lvl} levels given, the quantizer has {self.num_levels}")
+        cb = _np(self.codebooks).astype(np.float32, copy=False)
+        flat = np.concatenate([cb[:n_lvl].reshape(-1, self.dim), np.zeros((1, self.dim), np.float32)])
+        idx = np.where(codes >= 0, codes + np.arange(n_lvl) * self.codebook_size, n_lvl * self.codebook_size)
+        return flat[idx].sum(1) if n_lvl != 1 else flat[idx[:, 0]]
+
     # -- training -------------------------------------------------------------------------------------------
     def forward(
         self, x: torch.Tensor, with_dropped: bool = True, generator: torch.Generator | None = None
