@@ -1,19 +1,27 @@
 """Fit a small Emu3 VQ-VAE (``transformers.Emu3VQVAE``) on camera frames, so image tokens carry information.
 
 The smoke build's VQ model is random: its codes are noise. :func:`fit_vqvae` trains a small ``Emu3VQVAE`` on
-``[N, H, W, 3]`` uint8 frames with the standard VQ-VAE objective -- pixel MSE + ``beta`` x commitment -- and an
-EMA codebook (Emu3's quantizer is a bare nearest-code lookup with no loss of its own, so the codebook is updated
-by exponential moving averages of the encodings assigned to each code; codes unused for a while are re-seeded
-from the current batch's encodings). The frames go through the model exactly as
-:class:`~omnisat_train.core.vision.VQImageEncoder` feeds them at encode time (same normalization, the image
-repeated ``temporal_downsample_factor`` times, ``quant_conv``, nearest code) and are decoded as
-``Emu3VQVAE.decode`` does, so the fitted and the used paths are the same computation. The output folder is a
-plain ``save_pretrained`` folder (``load_tokenizers(..., vqvae=out_dir)`` loads it) plus ``vq_fit_report.json``:
-held-out reconstruction error against the random-init model of the same config and the mean training frame,
-codebook usage and perplexity, the file checksums and the VQ fingerprint (:func:`load_fitted_vqvae` checks both).
+``[N, H, W, 3]`` uint8 frames with the standard VQ-VAE objective (pixel MSE + ``beta`` x commitment) and an
+EMA codebook: Emu3's quantizer is a bare nearest-code lookup with no loss of its own, so each code moves to
+the moving average of the encodings assigned to it, and codes unused for a while are re-seeded from the
+batch's encodings. Frames go through the model exactly as :class:`~omnisat_train.core.vision.VQImageEncoder`
+feeds them (same normalization, the image repeated ``temporal_downsample_factor`` times, ``quant_conv``,
+nearest code) and are decoded as ``Emu3VQVAE.decode`` does, so the fitted and the used paths are one
+computation. The output is a plain ``save_pretrained`` folder (``load_tokenizers(..., vqvae=out_dir)`` loads
+it) plus ``vq_fit_report.json``: held-out error against the random-init model of the same config and the mean
+training frame, codebook usage, perplexity, file checksums and the VQ fingerprint (:func:`load_fitted_vqvae`
+checks both).
 
-Measured on Meta-World ``corner`` frames (64x64): see "Measurement" at the end of this docstring; the default
-config (:func:`vq_fit_config`) was picked from it.
+Measurement (the defaults come from it): 2100 Meta-World v3 ``corner`` frames (64x64, scripted experts with
+30% noisy actions on reach / push / pick-place), 210 held out, batch 16, lr 2e-3, 4 epochs (476 steps), one
+torch thread under ``nice`` on a shared 2-core CPU: ~19-20 min. Held-out PSNR vs random-init / mean
+train frame:
+
+- factor 8, 512 codes, 0.22M params (default): 8x8 grid, 27.6 dB vs 7.7 / 24.7; 512 codes used, ppl 443
+- factor 4, 512 codes, 0.19M params: 16x16 grid, 26.2 dB vs 7.4 / 24.7; 512 codes used, ppl 384
+
+After 1 epoch both were below the mean frame (22.9 / 22.3 dB: the arm pose is in the codes, the static scene
+still blurred), so give a few epochs. 8x8 grids are also 79 tokens per view instead of 279.
 
 CLI: ``python -m omnisat_train.data.vq_fit --frames frames.npz --out DIR --epochs N`` (npz with ``frames``).
 """
@@ -53,10 +61,10 @@ def vq_fit_config(
 ):
     """A small ``Emu3VQVAEConfig`` with every size set (the class defaults are the 8.5B model's VQ).
 
-    ``spatial_factor`` (a power of two) sets the grid: 64x64 frames give 8x8 codes at 8, 16x16 at 4. Channels are
-    multiples of 32 (Emu3 uses 32-group GroupNorm); ``embed_dim`` equals ``latent_channels`` (Emu3's decoder
-    concatenates the two along the batch axis); ``temporal_downsample_factor`` is 1: a still image is one frame,
-    not a repeated clip, which halves the encoder's and decoder's work.
+    ``spatial_factor`` (a power of two) sets the grid: 64x64 frames give 8x8 codes at 8, 16x16 at 4.
+    Channels are multiples of 32 (Emu3 uses 32-group GroupNorm); ``embed_dim`` equals ``latent_channels``
+    (Emu3's decoder concatenates the two along the batch axis); ``temporal_downsample_factor`` is 1: a still
+    image is one frame, not a repeated clip, which halves the encoder's and decoder's work.
     """
     from transformers import Emu3VQVAEConfig
 
@@ -104,11 +112,11 @@ class VQFitReport:
     codebook_usage: float
     """``codebook_used / codebook_size``."""
     perplexity: float
-    """``exp`` of the entropy of the code histogram over the evaluated frames: the effective number of codes."""
+    """``exp`` of the entropy of the evaluated frames' code histogram: the effective number of codes."""
     dead_code_restarts: int
     final_loss: float
     fingerprint: str = ""
-    """:func:`~omnisat_train.data.tokenization.vq_fingerprint` of the saved model (stable across save/load)."""
+    """:func:`~omnisat_train.data.tokenization.vq_fingerprint` of the saved model (same after loading)."""
     files: dict[str, str] = field(default_factory=dict)
     """sha256 of every saved model file."""
 
@@ -137,7 +145,7 @@ def _check_frames(frames: Any, spatial_factor: int) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------ the model's paths
 def _pixels(encoder: VQImageEncoder, frames: np.ndarray) -> torch.Tensor:
-    """uint8 ``[B, H, W, 3]`` -> normalized ``[B, 3, H, W]``, exactly as :meth:`VQImageEncoder.encode` does."""
+    """uint8 ``[B, H, W, 3]`` -> normalized ``[B, 3, H, W]``, as :meth:`VQImageEncoder.encode` does."""
     return (torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0 - encoder.mean) / encoder.std
 
 
@@ -155,7 +163,7 @@ def _nearest(codebook: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
 
 
 def _decode(model: torch.nn.Module, quant: torch.Tensor) -> torch.Tensor:
-    """``Emu3VQVAE.decode`` from quantized latents ``[B, T', D, h, w]`` (so gradients reach them): ``[B, T, 3, H, W]``."""
+    """``Emu3VQVAE.decode`` from latents ``[B, T', D, h, w]`` (gradients reach them): ``[B, T, 3, H, W]``."""
     b, t, _, h, w = quant.shape
     q = quant.permute(0, 2, 1, 3, 4)
     post = model.post_quant_conv(q)
@@ -170,7 +178,7 @@ def _decode(model: torch.nn.Module, quant: torch.Tensor) -> torch.Tensor:
 def _evaluate(
     model: torch.nn.Module, frames: np.ndarray, batch_size: int
 ) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Per-frame MSE on ``[0, 1]`` pixels through the used path (``VQImageEncoder.encode`` -> ``decode``) + grids."""
+    """Per-frame MSE on ``[0, 1]`` pixels through the used path (``VQImageEncoder.encode``, ``decode``)."""
     encoder = VQImageEncoder(model.eval(), batch_size=batch_size)
     errors, grids = [], []
     for i in range(0, len(frames), batch_size):
@@ -185,7 +193,7 @@ def _evaluate(
 
 
 class _EMACodebook:
-    """EMA codebook updates and dead-code restarts on ``model.quantize.embedding`` (Emu3 defines no VQ loss)."""
+    """EMA updates and dead-code restarts of ``model.quantize.embedding`` (Emu3 defines no VQ loss)."""
 
     def __init__(
         self, weight: torch.Tensor, decay: float, dead_threshold: float, gen: torch.Generator
@@ -256,7 +264,7 @@ def fit_vqvae(
     config: Any = None,
     epochs: float | None = None,
     steps: int | None = None,
-    batch_size: int = 32,
+    batch_size: int = 16,
     lr: float = 2e-3,
     seed: int = 0,
     val_fraction: float = 0.1,
@@ -269,10 +277,9 @@ def fit_vqvae(
 ) -> VQFitReport:
     """Train an ``Emu3VQVAE`` on ``frames`` (``[N, H, W, 3]`` uint8) and save it atomically into ``out_dir``.
 
-    Give ``epochs`` or ``steps`` (default: 10 epochs). A seeded ``val_fraction`` of the frames is held out for the
-    report; the training-set error and the codebook statistics use the first ``max_eval_frames`` training frames
-    (shuffled) and the held-out ones. ``num_threads`` sets torch's intra-op threads for the fit (restored after). Returns the report also
-    written to ``out_dir/vq_fit_report.json``.
+    Give ``epochs`` or ``steps`` (default: 4 epochs, as measured). A seeded ``val_fraction`` of the frames is
+    held out; the train error and codebook statistics use ``max_eval_frames`` (shuffled) training frames and
+    the held-out ones. ``num_threads`` sets torch's threads for the fit. Returns the report (also saved).
     """
     from tqdm.auto import tqdm
     from transformers import Emu3VQVAE
@@ -290,7 +297,7 @@ def fit_vqvae(
     n_val = min(len(frames) - 1, max(1, round(len(frames) * val_fraction)))
     val, train = frames[order[:n_val]], frames[order[n_val:]]
     per_epoch = math.ceil(len(train) / batch_size)
-    total = int(steps) if steps is not None else max(1, round((10 if epochs is None else epochs) * per_epoch))
+    total = int(steps) if steps is not None else max(1, round((4 if epochs is None else epochs) * per_epoch))
     if total < 1:
         raise ValueError(f"steps must be >= 1, got {total}")
 
@@ -306,8 +313,9 @@ def fit_vqvae(
             with torch.no_grad():  # Emu3's init makes outputs of std ~4 on [-1, 1] pixels: start near gray
                 model.decoder.conv_out.weight.mul_(0.1)
                 model.decoder.conv_out.bias.zero_()
-            loss, restarts = _train(model, train, total, batch_size, lr, beta, ema_decay, dead_threshold, seed,
-                                    progress, tqdm)  # fmt: skip
+            loss, restarts = _train(
+                model, train, total, batch_size, lr, beta, ema_decay, dead_threshold, seed, progress, tqdm
+            )
             px_train = _pixels(VQImageEncoder(model), train[:1024])
             _recalibrate_batchnorm(model, px_train, batch_size)
         train_err, train_grids = _evaluate(model, train[:max_eval_frames], batch_size)
@@ -322,9 +330,9 @@ def fit_vqvae(
     hist = np.bincount(codes, minlength=config.codebook_size) / len(codes)
     nz = hist[hist > 0]
     report = VQFitReport(
-        steps=total, epochs=total / per_epoch, batch_size=batch_size, lr=lr, seed=seed, seconds=round(seconds, 2),
-        frame_shape=list(frames.shape[1:]), grid_shape=list(train_grids[0].shape), num_train=len(train),
-        num_val=len(val), codebook_size=int(config.codebook_size),
+        steps=total, epochs=total / per_epoch, batch_size=batch_size, lr=lr, seed=seed,
+        seconds=round(seconds, 2), frame_shape=list(frames.shape[1:]), grid_shape=list(train_grids[0].shape),
+        num_train=len(train), num_val=len(val), codebook_size=int(config.codebook_size),
         train_mse=float(train_err.mean()), val_mse=float(val_err.mean()),
         train_psnr=psnr(float(train_err.mean())), val_psnr=psnr(float(val_err.mean())),
         random_init_val_mse=float(baseline_err.mean()), random_init_val_psnr=psnr(float(baseline_err.mean())),
@@ -400,8 +408,8 @@ def _file_hashes(folder: Path) -> dict[str, str]:
 
 
 def save_fitted_vqvae(model: torch.nn.Module, out_dir: str | os.PathLike, report: VQFitReport) -> Path:
-    """``save_pretrained`` + the report, atomically; refuses to publish a folder that does not load back to the
-    same fingerprint."""
+    """``save_pretrained`` + the report, atomically; a folder that does not load back to the same fingerprint
+    is never published."""
     from transformers import Emu3VQVAE
 
     out = Path(out_dir)
@@ -412,7 +420,7 @@ def save_fitted_vqvae(model: torch.nn.Module, out_dir: str | os.PathLike, report
         loaded = vq_fingerprint(VQImageEncoder(Emu3VQVAE.from_pretrained(tmp).eval()))
         if loaded != report.fingerprint:
             raise RuntimeError(
-                f"the saved VQ model fingerprints {loaded}, the fitted one {report.fingerprint}: not saving it"
+                f"the saved VQ model fingerprints {loaded}, the fitted one {report.fingerprint}: not saved"
             )
         atomic_write_json(tmp / REPORT, report.to_dict())
     return out
@@ -458,7 +466,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     group = p.add_mutually_exclusive_group()
     group.add_argument("--epochs", type=float, default=None)
     group.add_argument("--steps", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--val-fraction", type=float, default=0.1)

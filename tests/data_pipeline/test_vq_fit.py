@@ -1,7 +1,8 @@
-"""Fitting the Emu3 VQ-VAE on real camera frames (the bundled Bridge WidowX views) gives image tokens that carry
-information: after a few steps it reconstructs held-out frames far better than the random-init model the smoke
-build uses, the saved folder loads through ``load_tokenizers`` unchanged (same fingerprint) and encodes frames to
-the expected grid, and a corrupted file is refused with an error naming it.
+"""Fitting the Emu3 VQ-VAE on real camera frames (the bundled Bridge WidowX views) gives image tokens that
+carry information: after a few steps it reconstructs held-out frames far better than the random-init model the
+smoke build uses, the training path computes the same codes and pixels as ``VQImageEncoder.encode`` and
+``Emu3VQVAE.decode``, the saved folder loads through ``load_tokenizers`` unchanged (same fingerprint) and
+encodes frames to the expected grid, and a corrupted file is refused with an error naming it.
 
 The frames are mean-pooled to 32x32 so the fit and its evaluations stay a few seconds on 2 shared cores.
 """
@@ -14,10 +15,15 @@ import json
 import numpy as np
 import pytest
 
+from omnisat_train.core.vision import VQImageEncoder
 from omnisat_train.data.tokenization import load_tokenizers, vq_fingerprint
 from omnisat_train.data.vq_fit import (
     REPORT,
     VQFitReport,
+    _decode,
+    _latents,
+    _nearest,
+    _pixels,
     fit_vqvae,
     load_fitted_vqvae,
     main,
@@ -58,6 +64,22 @@ def test_fit_beats_random_init_and_reports(fitted, frames):
     assert set(saved) == {f.name for f in dataclasses.fields(VQFitReport)}
     assert saved["seed"] == 0 and saved["mean_frame_val_mse"] > 0 and saved["seconds"] > 0
     assert {"config.json", "model.safetensors"} <= set(saved["files"])
+
+
+def test_training_path_is_the_encode_decode_path(fitted, frames):
+    """What the fit optimizes is what encoding and decoding compute (same codes, same pixels)."""
+    import torch
+
+    model = load_fitted_vqvae(fitted[0])
+    encoder = VQImageEncoder(model)
+    with torch.no_grad():
+        z = _latents(model, _pixels(encoder, frames[:4]))
+        b, t, d, h, w = z.shape
+        idx = _nearest(model.quantize.embedding.weight, z.permute(0, 1, 3, 4, 2).reshape(-1, d))
+        grids = np.stack(encoder.encode(frames[:4]))
+        np.testing.assert_array_equal(idx.view(b, h, w).numpy(), grids)
+        quant = model.quantize.embedding.weight[idx].view(b, t, h, w, d).permute(0, 1, 4, 2, 3)
+        torch.testing.assert_close(_decode(model, quant)[:, 0], model.decode(torch.from_numpy(grids).long()))
 
 
 def test_saved_folder_loads_through_load_tokenizers(fitted, frames, smoke):
