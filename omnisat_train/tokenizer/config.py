@@ -147,7 +147,8 @@ class OmniSATConfig:
     ``fit.MIN_EPOCH_STEPS`` steps, so a small dataset still gets some EMA steps), so the budget scales with the
     data: the earlier fixed 1000 steps x 8192 windows took minutes on 2 cores whatever the dataset's size
     (docs/tokenizer.md has the measured quality per budget). Set to None when :attr:`steps` is given (it does not
-    apply then), so a config with explicit steps has the same fields, and content hash, as before epochs existed."""
+    apply then), so a config with explicit steps has the same fields, and content hash, as before the epoch default
+    existed; an epochs value other than the default given together with steps is kept (and ignored by the fit)."""
     batch_size: int = 8192
     """Chunks per step (over all embodiments)."""
     lr: float = 2e-4
@@ -189,8 +190,11 @@ class OmniSATConfig:
             raise ValueError(f"steps must be >= 0, got {self.steps}")
         if self.epochs is not None and not self.epochs > 0:
             raise ValueError(f"epochs must be > 0 or None, got {self.epochs}")
-        if self.steps is not None and self.epochs is not None:
-            object.__setattr__(self, "epochs", None)  # explicit steps win; see the field's docstring
+        if self.steps is not None and self.epochs == DEFAULT_EPOCHS:
+            # Explicit steps with the default epochs: epochs does not apply (see the field's docstring). An epochs
+            # value given with steps is kept (steps win in the fit), so a file of the earlier version that has both
+            # keeps its dict and content hash.
+            object.__setattr__(self, "epochs", None)
         if self.order not in ("dof_major", "level_major"):
             raise ValueError(f"order must be 'dof_major' or 'level_major', got {self.order!r}")
         if self.symbol_map not in ("group", "group_level"):

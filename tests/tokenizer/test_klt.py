@@ -113,6 +113,8 @@ def test_fit_budget_scales_with_the_data():
     assert fit_budget(cfg, 1_000)[0] == MIN_EPOCH_STEPS  # the floor
     explicit = dataclasses.replace(cfg, steps=7)
     assert explicit.epochs is None and fit_budget(explicit, 100_000)[0] == 7  # explicit steps win
+    both = OmniSATConfig(steps=7, epochs=3.0)  # e.g. a file of the earlier version: kept as written, steps win
+    assert both.epochs == 3.0 and fit_budget(both, 100_000)[0] == 7
     with pytest.raises(ValueError, match="set steps or epochs"):
         OmniSATConfig(steps=None, epochs=None)
     with pytest.raises(ValueError, match="scalar_step"):
