@@ -66,11 +66,17 @@ def test_fit_beats_random_init_and_reports(fitted, frames):
     assert {"config.json", "model.safetensors"} <= set(saved["files"])
 
 
-def test_training_path_is_the_encode_decode_path(fitted, frames):
+@pytest.mark.parametrize("name", ["vq_fit_config", "smoke tiny (temporal factor 2, BatchNorm blocks)"])
+def test_training_path_is_the_encode_decode_path(name, frames):
     """What the fit optimizes is what encoding and decoding compute (same codes, same pixels)."""
     import torch
+    from transformers import Emu3VQVAE
 
-    model = load_fitted_vqvae(fitted[0])
+    from omnisat_train.smoke.build import tiny_vqvae_config
+
+    torch.manual_seed(0)
+    model = Emu3VQVAE(vq_fit_config(codebook_size=128, spatial_factor=4) if name == "vq_fit_config" else
+                      tiny_vqvae_config()).eval()  # fmt: skip
     encoder = VQImageEncoder(model)
     with torch.no_grad():
         z = _latents(model, _pixels(encoder, frames[:4]))
