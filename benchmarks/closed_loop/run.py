@@ -26,7 +26,8 @@ class CellResult:
     loss_start: float = float("nan")
     loss_end: float = float("nan")
     tokens_per_chunk: float = float("nan")
-    params: int = 0
+    wall_seconds: float = 0.0
+    """Training + closed-loop evaluations."""
 
 
 def recipe(artifacts: Any, *, tokenizer: str, seed: int, steps: int, every: int, run_root: Path, quick: bool):
@@ -51,10 +52,10 @@ def recipe(artifacts: Any, *, tokenizer: str, seed: int, steps: int, every: int,
 
 def run_cell(artifacts: Any, loop_cfg: Any, *, tokenizer: str, seed: int, steps: int, every: int, run_root: Path,
              quick: bool, video_dir: Path | None) -> CellResult:  # fmt: skip
-    from omnisat_train.policy import Policy
-    from omnisat_train.sim.closed_loop import evaluate_closed_loop
+    """Train one run; every checkpoint is evaluated in closed loop by the trainer's ``on_checkpoint`` hook (the
+    dashboard path), so ``eval/success/<task>`` is in the run's metrics too."""
+    from omnisat_train.sim.closed_loop import checkpoint_hook
     from omnisat_train.sim.demos import EMBODIMENT
-    from omnisat_train.training.checkpoint import list_checkpoints
     from omnisat_train.training.trainer import train
 
     cfg = recipe(artifacts, tokenizer=tokenizer, seed=seed, steps=steps, every=every, run_root=run_root,
@@ -63,24 +64,20 @@ def run_cell(artifacts: Any, loop_cfg: Any, *, tokenizer: str, seed: int, steps:
     clock = [0.0]
 
     def on_step(out: Any) -> None:
-        clock[0] += out.seconds
+        clock[0] += out.seconds  # step time only: the closed-loop evaluations are not training time
         elapsed[out.step] = clock[0]
 
-    result = train(cfg, on_step=on_step)
+    reports: list[tuple[int, Any]] = []
+    hook = checkpoint_hook(loop_cfg, embodiment=EMBODIMENT, video_dir=video_dir, reports=reports)
+    t0 = time.perf_counter()
+    result = train(cfg, on_step=on_step, on_checkpoint=hook)
     cell = CellResult(tokenizer=tokenizer, seed=seed, loss_start=result.summary.get("loss_start", float("nan")),
                       loss_end=result.summary.get("loss_end", float("nan")))  # fmt: skip
-    checkpoints = list_checkpoints(cfg.run_dir)
-    for i, ckpt in enumerate(checkpoints):
-        step = int(ckpt.name)
-        policy = Policy.from_pretrained(ckpt)
-        cell.params = sum(p.numel() for p in policy.model.parameters())
-        last = i == len(checkpoints) - 1
-        t0 = time.perf_counter()
-        report = evaluate_closed_loop(policy, loop_cfg, embodiment=EMBODIMENT,
-                                      video_dir=video_dir if last else None, progress=False)  # fmt: skip
+    for step, report in reports:
         cell.steps.append(step)
         cell.train_seconds.append(round(elapsed.get(step, float("nan")), 2))
         cell.success.append({t: r.success_rate for t, r in report.tasks.items()})
-        cell.details.append({**report.to_dict(), "eval_seconds": round(time.perf_counter() - t0, 1)})
+        cell.details.append(report.to_dict())
         cell.tokens_per_chunk = float(np.mean([r.tokens_per_chunk for r in report.tasks.values()]))
+    cell.wall_seconds = round(time.perf_counter() - t0, 1)
     return cell

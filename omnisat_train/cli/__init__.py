@@ -6,6 +6,8 @@
     omnisat-train eval CHECKPOINT --shard-dir SHARDS        decoded-action error on held-back episodes
     omnisat-train serve CHECKPOINT                          a policy server
     omnisat-train push DIR REPO_ID                          upload a tokenizer or checkpoint to the Hub
+    omnisat-train sim demos|build                           Meta-World demonstrations -> training shards
+    omnisat-train eval RUN --mode sim                       closed-loop success in Meta-World
 
 Every step prints what it wrote and the next command. Bad input (a missing path, a dataset whose format cannot be
 detected, a malformed file) is one line on stderr and exit status 2, not a traceback.
@@ -26,12 +28,12 @@ USER_ERRORS = (CLIError, FileNotFoundError, NotADirectoryError, ValueError, KeyE
 
 def build_parser() -> argparse.ArgumentParser:
     """The parser of every subcommand (each module adds its own and sets ``func``)."""
-    from omnisat_train.cli import evaluate, hub, pretokenize, serve, tokenizer
+    from omnisat_train.cli import evaluate, hub, pretokenize, serve, sim, tokenizer
 
     p = argparse.ArgumentParser(prog="omnisat-train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     sub = p.add_subparsers(dest="area", required=True)
-    for module in (tokenizer, pretokenize, evaluate, serve, hub):
+    for module in (tokenizer, pretokenize, evaluate, serve, hub, sim):
         module.add_parser(sub)
     return p
 

@@ -1,5 +1,7 @@
 """``omnisat-train eval CHECKPOINT``: evaluate a saved checkpoint, no training.
 
+``--mode sim`` runs the policy in closed loop in Meta-World (:mod:`omnisat_train.sim.closed_loop`).
+
 Offline mode (the default): the held-back episodes of a pretokenized dataset -- the same split training held back
 (stable hash of the episode id, ``--holdout-episodes`` per embodiment; the run's own setting by default) -- through
 :mod:`omnisat_train.training.evaluate`: teacher-forced loss and accuracy, then every keyframe's packet generated,
@@ -35,6 +37,13 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--structured", action=argparse.BooleanOptionalAction, default=True,
                    help="decode under the packet grammar, as a deployed policy does (default on)")
     p.add_argument("--device", default="cpu")
+    sim = p.add_argument_group("--mode sim (closed loop in Meta-World)")
+    sim.add_argument("--tasks", default="reach-v3,push-v3,pick-place-v3", help="Meta-World tasks, comma-separated")
+    sim.add_argument("--episodes", type=int, default=50, help="seeded evaluation episodes per task")
+    sim.add_argument("--execute-steps", type=int, help="actions run per predicted chunk (default: half the chunk)")
+    sim.add_argument("--max-steps", type=int, default=200, help="step limit per episode")
+    sim.add_argument("--embodiment", help="the policy's embodiment to act as (default: its first)")
+    sim.add_argument("--videos", type=Path, help="GIF folder (default: <checkpoint>/closed_loop_videos)")
     p.add_argument("--out", type=Path, help="write the metrics json here (default: <pretrained_model>/../eval.json)")
     p.set_defaults(func=run)
 
@@ -95,7 +104,7 @@ def offline_metrics(args: argparse.Namespace, root: Path) -> dict[str, float]:
     vocab = ActionVocab.from_pretrained(root, action_tokenizer=action, model=model)
     builder = SampleBuilder(vocab, ImageLayout.from_tokenizer(text, data.codebook_size),
                             SampleConfig(max_length=cfg.data.seq_len, bos_id=text.bos_token_id,
-                                         targets=cfg.loss.sample_targets()))  # fmt: skip
+                                         max_frames=cfg.data.max_frames, targets=cfg.loss.sample_targets()))  # fmt: skip
     collate = PackingCollator(cfg.data.seq_len, text.pad_token_id, attn_implementation=cfg.model.attn_implementation,
                               mask_dtype=model.dtype)  # fmt: skip
     metrics = teacher_forced_metrics(model, episodes, builder=builder, collate=collate, seq_len=cfg.data.seq_len,
@@ -121,8 +130,38 @@ def offline_metrics(args: argparse.Namespace, root: Path) -> dict[str, float]:
     return metrics
 
 
+def sim_metrics(args: argparse.Namespace, root: Path) -> dict[str, float]:
+    """Closed loop in Meta-World (the ``sim`` extra): ``eval/success/<task>`` over ``--episodes`` unseen seeded
+    layouts per task, chunks executed ``--execute-steps`` at a time, GIFs of the first episodes."""
+    import importlib.util
+
+    if importlib.util.find_spec("metaworld") is None:
+        raise CLIError("--mode sim needs the simulator: pip install 'omnisat-train[sim]'")
+    from omnisat_train.policy import Policy
+    from omnisat_train.sim.closed_loop import ClosedLoopConfig, evaluate_closed_loop
+
+    policy = Policy.from_pretrained(root, device=args.device, structured=args.structured)
+    embodiment = args.embodiment or next(iter(policy.embodiments))
+    io = policy.embodiments[embodiment]
+    cfg = ClosedLoopConfig(tasks=tuple(args.tasks.split(",")), episodes=args.episodes,
+                           execute_steps=args.execute_steps or max(1, io.horizon // 2), max_steps=args.max_steps,
+                           image_size=io.image_size[0] if io.image_size else 64)  # fmt: skip
+    videos = args.videos or root.parent / "closed_loop_videos"
+    report = evaluate_closed_loop(policy, cfg, embodiment=embodiment, video_dir=videos)
+    metrics = report.metrics()
+    for name, r in report.tasks.items():
+        metrics[f"eval/tokens_per_chunk/{name}"] = r.tokens_per_chunk
+        metrics[f"eval/invalid_frac/{name}"] = r.invalid_frac
+        metrics[f"eval/control_hz/{name}"] = r.control_hz
+    print(f"videos: {videos}")
+    return metrics
+
+
 #: Evaluation modes: ``name -> fn(args, pretrained_dir) -> metrics``.
-MODES: dict[str, Callable[[argparse.Namespace, Path], dict[str, float]]] = {"offline": offline_metrics}
+MODES: dict[str, Callable[[argparse.Namespace, Path], dict[str, float]]] = {
+    "offline": offline_metrics,
+    "sim": sim_metrics,
+}
 
 
 def run(args: argparse.Namespace) -> int:

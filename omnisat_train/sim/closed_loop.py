@@ -196,3 +196,26 @@ def evaluate_closed_loop(policy: Any, cfg: ClosedLoopConfig, *, embodiment: str,
     results = {t: run_task(policy, t, adapter, cfg, video_dir=Path(video_dir) if video_dir else None,
                            progress=progress) for t in cfg.tasks}  # fmt: skip
     return ClosedLoopReport(config=asdict(cfg), tasks=results)
+
+
+def checkpoint_hook(cfg: ClosedLoopConfig, *, embodiment: str, video_dir: str | Path | None = None,
+                    device: str = "cpu", reports: list[tuple[int, ClosedLoopReport]] | None = None) -> Any:  # fmt: skip
+    """A trainer ``on_checkpoint`` hook: every checkpoint runs in closed loop; ``eval/success/<task>`` and the
+    other :meth:`ClosedLoopReport.metrics` go to the dashboard, the first GIF of each task as ``eval/video/<task>``.
+    ``reports`` collects ``(step, report)`` for the caller (a benchmark)."""
+
+    def hook(checkpoint: Path, step: int) -> dict[str, Any]:
+        from omnisat_train.policy import Policy
+
+        policy = Policy.from_pretrained(checkpoint, device=device)
+        where = Path(video_dir) / f"step{step:06d}" if video_dir is not None else None
+        report = evaluate_closed_loop(policy, cfg, embodiment=embodiment, video_dir=where, progress=False)
+        if reports is not None:
+            reports.append((step, report))
+        out: dict[str, Any] = dict(report.metrics())
+        for name, r in report.tasks.items():
+            if r.videos:
+                out[f"eval/video/{name}"] = Path(r.videos[0])
+        return out
+
+    return hook

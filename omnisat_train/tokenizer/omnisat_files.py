@@ -104,6 +104,9 @@ class OmniSATFilesMixin:
             save_file(self._tensors(), str(tmp / "codebooks.safetensors"))
             (tmp / "bpe.json").write_text(self.bpe.to_str())
             (tmp / "fit_report.json").write_text(json.dumps(self.fit_report, indent=1))
+            from omnisat_train.tokenizer.model_card import write_tokenizer_card
+
+            write_tokenizer_card(self, tmp)  # README.md: the model card (descriptive, not hashed)
 
     @classmethod
     def from_pretrained(cls: type[T], path: str | os.PathLike, device: str = "cpu") -> T:

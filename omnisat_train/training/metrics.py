@@ -262,6 +262,18 @@ class MetricsLogger:
         if self._run is not None:
             self._guarded(self._run.log, values, step=step)
 
+    def log_video(self, key: str, path: str | Path, step: int) -> None:
+        """Log a rollout video (gif / mp4 already on disk) as wandb media; the JSONL record holds its path."""
+        if not self.enabled:
+            return
+        check_metric_name(key)
+        self._write(step, {key: str(path)})
+        if self._run is not None:
+            import wandb
+
+            fmt = Path(path).suffix.lstrip(".") or "gif"
+            self._guarded(self._run.log, {key: wandb.Video(str(path), format=fmt)}, step=step)
+
     def log_figure(self, key: str, figure: Any, step: int) -> Path | None:
         """Save a matplotlib figure as ``media/<key>/<step>.png`` and log it as a wandb image; the JSONL record
         holds the PNG path relative to the run dir."""

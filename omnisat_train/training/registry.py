@@ -90,13 +90,14 @@ _register(
 _register(
     RecipeConfig(
         name="metaworld_cpu",
-        # Closed-loop Meta-World policies on CPU (benchmarks/closed_loop): a ~3 M-parameter random Emu3 that sees
-        # the current frame (+ state) and emits one chunk; shards come from omnisat_train.sim.pipeline.
+        # Closed-loop Meta-World policies on CPU (benchmarks/closed_loop): a ~1.5 M-parameter random Emu3 that sees
+        # the current frame (+ state) and emits one chunk; shards come from omnisat_train.sim.pipeline
+        # (`omnisat-train sim build` prints the command). 2 CPU cores run ~1 step/s of it.
         model=ModelConfig(
             vocab_size=2048,
-            hidden_size=256,
-            intermediate_size=768,
-            num_hidden_layers=4,
+            hidden_size=128,
+            intermediate_size=384,
+            num_hidden_layers=3,
             num_attention_heads=4,
             num_key_value_heads=2,
             max_position_embeddings=1024,

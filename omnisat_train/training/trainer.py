@@ -22,7 +22,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -67,12 +67,14 @@ class TrainResult:
 
 
 def train(cfg: RecipeConfig, *, action_tokenizer: Any = None,
-          on_step: Callable[[StepResult], None] | None = None) -> TrainResult:  # fmt: skip
+          on_step: Callable[[StepResult], None] | None = None,
+          on_checkpoint: CheckpointHook | None = None) -> TrainResult:  # fmt: skip
     """Run ``cfg`` end to end on this process (every rank calls it). ``action_tokenizer`` (any
     :class:`~omnisat_train.tokenizer.base.ActionTokenizer`, the one the shards were made with) replaces loading
-    ``cfg.action_tokenizer.path``. ``on_step`` is called after every step."""
+    ``cfg.action_tokenizer.path``. ``on_step`` is called after every step, ``on_checkpoint`` after every checkpoint
+    (see :data:`CheckpointHook`)."""
     with _fresh_accelerate_state():
-        trainer = Trainer(cfg, action_tokenizer=action_tokenizer, on_step=on_step)
+        trainer = Trainer(cfg, action_tokenizer=action_tokenizer, on_step=on_step, on_checkpoint=on_checkpoint)
         try:
             return trainer.train()
         finally:
@@ -98,18 +100,24 @@ class _fresh_accelerate_state:
             os.environ["ACCELERATE_USE_DEEPSPEED"] = self.exported
 
 
+#: ``(checkpoint_dir, step) -> metrics`` called on rank 0 after every checkpoint (e.g. a closed-loop evaluation,
+#: :func:`omnisat_train.sim.closed_loop.checkpoint_hook`): numbers are logged as metrics, paths as videos.
+CheckpointHook = Callable[[Path, int], Mapping[str, Any] | None]
+
+
 class Trainer:
     """One run, set up and ready to step (see the module docstring). Tests and benchmarks drive :meth:`step` on
     exactly what a run trains: ``model`` / ``optimizer`` (prepared), ``scheduler``, ``loader``, ``ga``."""
 
     def __init__(self, cfg: RecipeConfig, *, action_tokenizer: Any = None,
-                 on_step: Callable[[StepResult], None] | None = None) -> None:  # fmt: skip
+                 on_step: Callable[[StepResult], None] | None = None,
+                 on_checkpoint: CheckpointHook | None = None) -> None:  # fmt: skip
         from accelerate.utils import set_seed
 
         from omnisat_train.training.distributed import build_accelerator, launch_report
         from omnisat_train.training.run_lock import lock_run_directory
 
-        self.cfg, self.on_step = cfg, on_step
+        self.cfg, self.on_step, self.on_checkpoint = cfg, on_step, on_checkpoint
         self.t_start = time.perf_counter()
         acc = self.accelerator = build_accelerator(cfg)
         self.main, self.world, self.ga = (
@@ -340,6 +348,14 @@ class Trainer:
     def _save(self) -> None:
         self.checkpointer.save(self.progress, self.vocab.content_hash, model=self.model, optimizer=self.optimizer, scheduler=self.scheduler,
                                loader=self.loader)  # fmt: skip
+        if self.on_checkpoint is not None and self.main:
+            # The checkpoint as saved (what a user would deploy), evaluated by rank 0; the others wait at the next
+            # collective. Metrics go to the dashboard at this step, videos as media.
+            out = self.on_checkpoint(self.checkpointer.last, self.progress.step) or {}
+            for key, value in out.items():
+                if isinstance(value, str | Path):
+                    self.logger.log_video(key, value, self.progress.step)
+            self.logger.log({k: v for k, v in out.items() if not isinstance(v, str | Path)}, self.progress.step)
 
     def _finish(self, result: TrainResult) -> TrainResult:
         """The final evaluation (a completed run that trained), the final checkpoint, the summary."""
