@@ -13,12 +13,12 @@ training frame, codebook usage, perplexity, file checksums and the VQ fingerprin
 checks both).
 
 Measurement (the defaults come from it): 2100 Meta-World v3 ``corner`` frames (64x64, scripted experts with
-30% noisy actions on reach / push / pick-place), 210 held out, batch 16, lr 2e-3, 4 epochs (476 steps), one
-torch thread under ``nice`` on a shared 2-core CPU: ~19-20 min. Held-out PSNR vs random-init / mean
-train frame:
+30% noisy actions on reach / push / pick-place), 210 held out, batch 16, lr 2e-3, one torch thread under
+``nice`` on a shared 2-core CPU. Held-out PSNR vs the random-init model / the mean train frame:
 
-- factor 8, 512 codes, 0.22M params (default): 8x8 grid, 27.6 dB vs 7.7 / 24.7; 512 codes used, ppl 443
-- factor 4, 512 codes, 0.19M params: 16x16 grid, 26.2 dB vs 7.4 / 24.7; 512 codes used, ppl 384
+- factor 8, 512 codes, 0.22M params, 6 epochs = 714 steps, 9.3 min (the default): 8x8 grid, 28.7 dB vs
+  7.7 / 24.7 dB; all 512 codes used, perplexity 453. At 4 epochs 27.6 dB; with 1024 codes 26.9 dB (4 epochs).
+- factor 4, 512 codes, 0.19M params, 4 epochs: 16x16 grid, 26.2 dB vs 7.4 / 24.7 dB; perplexity 384.
 
 After 1 epoch both were below the mean frame (22.9 / 22.3 dB: the arm pose is in the codes, the static scene
 still blurred), so give a few epochs. 8x8 grids are also 79 tokens per view instead of 279.
@@ -277,7 +277,7 @@ def fit_vqvae(
 ) -> VQFitReport:
     """Train an ``Emu3VQVAE`` on ``frames`` (``[N, H, W, 3]`` uint8) and save it atomically into ``out_dir``.
 
-    Give ``epochs`` or ``steps`` (default: 4 epochs, as measured). A seeded ``val_fraction`` of the frames is
+    Give ``epochs`` or ``steps`` (default: 6 epochs, as measured). A seeded ``val_fraction`` of the frames is
     held out; the train error and codebook statistics use ``max_eval_frames`` (shuffled) training frames and
     the held-out ones. ``num_threads`` sets torch's threads for the fit. Returns the report (also saved).
     """
@@ -297,7 +297,7 @@ def fit_vqvae(
     n_val = min(len(frames) - 1, max(1, round(len(frames) * val_fraction)))
     val, train = frames[order[:n_val]], frames[order[n_val:]]
     per_epoch = math.ceil(len(train) / batch_size)
-    total = int(steps) if steps is not None else max(1, round((4 if epochs is None else epochs) * per_epoch))
+    total = int(steps) if steps is not None else max(1, round((6 if epochs is None else epochs) * per_epoch))
     if total < 1:
         raise ValueError(f"steps must be >= 1, got {total}")
 
