@@ -70,7 +70,10 @@ def run_cell(artifacts: Any, loop_cfg: Any, *, tokenizer: str, seed: int, steps:
     reports: list[tuple[int, Any]] = []
     hook = checkpoint_hook(loop_cfg, embodiment=EMBODIMENT, video_dir=video_dir, reports=reports)
     t0 = time.perf_counter()
-    result = train(cfg, on_step=on_step, on_checkpoint=hook)
+    try:
+        result = train(cfg, on_step=on_step, on_checkpoint=hook)
+    finally:
+        hook.pool.close()
     cell = CellResult(tokenizer=tokenizer, seed=seed, loss_start=result.summary.get("loss_start", float("nan")),
                       loss_end=result.summary.get("loss_end", float("nan")))  # fmt: skip
     for step, report in reports:

@@ -118,59 +118,86 @@ def _save_gif(frames: Sequence[np.ndarray], path: Path, fps: float) -> None:
                        duration=max(20, int(1000 / fps)), loop=0)  # fmt: skip
 
 
+class EnvPool:
+    """Meta-World environments kept for reuse (creating one takes ~2–3 s; a reset with a new seed is ~50 ms), so
+    a benchmark evaluating many checkpoints builds each task's environments once."""
+
+    def __init__(self) -> None:
+        self._envs: dict[tuple[Any, ...], list[MetaWorldTask]] = {}
+
+    def get(self, task: str, n: int, cfg: ClosedLoopConfig) -> list[MetaWorldTask]:
+        key = (task, cfg.image_size, cfg.camera, cfg.max_steps)
+        envs = self._envs.setdefault(key, [])
+        while len(envs) < n:
+            envs.append(MetaWorldTask(task, image_size=cfg.image_size, camera=cfg.camera, max_steps=cfg.max_steps))
+        return envs[:n]
+
+    def close(self) -> None:
+        for envs in self._envs.values():
+            for env in envs:
+                env.close()
+        self._envs.clear()
+
+
 def run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLoopConfig, *,
-             video_dir: Path | None = None, progress: bool = True) -> TaskResult:  # fmt: skip
-    """``cfg.episodes`` seeded episodes of ``task``, ``cfg.batch_size`` at a time."""
+             video_dir: Path | None = None, progress: bool = True, pool: EnvPool | None = None) -> TaskResult:  # fmt: skip
+    """``cfg.episodes`` seeded episodes of ``task``, ``cfg.batch_size`` at a time (environments from ``pool``)."""
+    own = pool is None
+    pool = EnvPool() if pool is None else pool
+    try:
+        return _run_task(policy, task, adapter, cfg, video_dir=video_dir, progress=progress, pool=pool)
+    finally:
+        if own:
+            pool.close()
+
+
+def _run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLoopConfig, *,
+              video_dir: Path | None, progress: bool, pool: EnvPool) -> TaskResult:  # fmt: skip
     successes, lengths, latencies, per_chunk, tokens, invalid = [], [], [], [], [], []
     busy, steps_total, videos = 0.0, 0, []
     bar = tqdm(total=cfg.episodes, desc=f"closed loop {task}", unit="ep", disable=not progress, dynamic_ncols=True)
     for first in range(0, cfg.episodes, cfg.batch_size):
         seeds = list(range(cfg.seed_base + first, cfg.seed_base + min(first + cfg.batch_size, cfg.episodes)))
-        envs = [MetaWorldTask(task, image_size=cfg.image_size, camera=cfg.camera, max_steps=cfg.max_steps)
-                for _ in seeds]  # fmt: skip
-        try:
-            t0 = time.perf_counter()
-            obs = [env.reset(s) for env, s in zip(envs, seeds)]
-            record = [first + i < cfg.videos_per_task for i in range(len(envs))]
-            frames: list[list[np.ndarray]] = [[o.image] if r else [] for o, r in zip(obs, record)]
-            plans: list[list[np.ndarray]] = [[] for _ in envs]
-            done = [False] * len(envs)
-            ok = [False] * len(envs)
-            while not all(done):
-                need = [i for i in range(len(envs)) if not done[i] and not plans[i]]
-                if need:
-                    t1 = time.perf_counter()
-                    outs = policy.infer_batch([adapter(obs[i], envs[i].instruction) for i in need])
-                    dt = time.perf_counter() - t1
-                    latencies.append(dt * 1e3)
-                    per_chunk.append(dt * 1e3 / len(need))
-                    for i, o in zip(need, outs):
-                        k = min(cfg.execute_steps, len(o.actions))
-                        plans[i] = list(np.asarray(o.actions[:k], dtype=np.float32))
-                        tokens.append(o.num_tokens)
-                        invalid.append(not o.valid)
-                for i in range(len(envs)):
-                    if done[i]:
-                        continue
-                    action = plans[i].pop(0)
-                    look = record[i] or (adapter.view and not plans[i])  # the next re-plan needs the frame
-                    obs[i], ok[i], done[i] = envs[i].step(action, render=bool(look))
-                    steps_total += 1
-                    if record[i]:
-                        frames[i].append(obs[i].image)
-            busy += time.perf_counter() - t0
-            for i, env in enumerate(envs):
-                successes.append(ok[i])
-                lengths.append(env.steps)
-                if record[i] and video_dir is not None:
-                    path = Path(video_dir) / f"{task}_ep{first + i:03d}_{'success' if ok[i] else 'fail'}.gif"
-                    _save_gif(frames[i], path, FPS / 4)
-                    videos.append(str(path))
-            bar.update(len(envs))
-            bar.set_postfix(success=f"{np.mean(successes):.2f}")
-        finally:
-            for env in envs:
-                env.close()
+        envs = pool.get(task, len(seeds), cfg)
+        t0 = time.perf_counter()
+        obs = [env.reset(s) for env, s in zip(envs, seeds)]
+        record = [first + i < cfg.videos_per_task for i in range(len(envs))]
+        frames: list[list[np.ndarray]] = [[o.image] if r else [] for o, r in zip(obs, record)]
+        plans: list[list[np.ndarray]] = [[] for _ in envs]
+        done = [False] * len(envs)
+        ok = [False] * len(envs)
+        while not all(done):
+            need = [i for i in range(len(envs)) if not done[i] and not plans[i]]
+            if need:
+                t1 = time.perf_counter()
+                outs = policy.infer_batch([adapter(obs[i], envs[i].instruction) for i in need])
+                dt = time.perf_counter() - t1
+                latencies.append(dt * 1e3)
+                per_chunk.append(dt * 1e3 / len(need))
+                for i, o in zip(need, outs):
+                    k = min(cfg.execute_steps, len(o.actions))
+                    plans[i] = list(np.asarray(o.actions[:k], dtype=np.float32))
+                    tokens.append(o.num_tokens)
+                    invalid.append(not o.valid)
+            for i in range(len(envs)):
+                if done[i]:
+                    continue
+                action = plans[i].pop(0)
+                look = record[i] or (adapter.view and not plans[i])  # the next re-plan needs the frame
+                obs[i], ok[i], done[i] = envs[i].step(action, render=bool(look))
+                steps_total += 1
+                if record[i]:
+                    frames[i].append(obs[i].image)
+        busy += time.perf_counter() - t0
+        for i, env in enumerate(envs):
+            successes.append(ok[i])
+            lengths.append(env.steps)
+            if record[i] and video_dir is not None:
+                path = Path(video_dir) / f"{task}_ep{first + i:03d}_{'success' if ok[i] else 'fail'}.gif"
+                _save_gif(frames[i][::4], path, FPS / 4)  # every 4th frame at 20 fps: real time, 4x smaller
+                videos.append(str(path))
+        bar.update(len(envs))
+        bar.set_postfix(success=f"{np.mean(successes):.2f}")
     bar.close()
     return TaskResult(
         task=task, episodes=len(successes), success_rate=float(np.mean(successes)), successes=successes,
@@ -181,7 +208,8 @@ def run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLoo
 
 
 def evaluate_closed_loop(policy: Any, cfg: ClosedLoopConfig, *, embodiment: str, view: str | None = None,
-                         video_dir: str | Path | None = None, progress: bool = True) -> ClosedLoopReport:  # fmt: skip
+                         video_dir: str | Path | None = None, progress: bool = True,
+                         pool: EnvPool | None = None) -> ClosedLoopReport:  # fmt: skip
     """Run every task of ``cfg`` with ``policy`` (a :class:`~omnisat_train.policy.Policy` or anything with its
     ``infer_batch`` / ``embodiments`` API) as ``embodiment``. ``view`` defaults to the embodiment's only camera."""
     io = policy.embodiments[embodiment]
@@ -194,7 +222,7 @@ def evaluate_closed_loop(policy: Any, cfg: ClosedLoopConfig, *, embodiment: str,
     if cfg.execute_steps < 1:
         raise ValueError(f"execute_steps must be >= 1, got {cfg.execute_steps}")
     results = {t: run_task(policy, t, adapter, cfg, video_dir=Path(video_dir) if video_dir else None,
-                           progress=progress) for t in cfg.tasks}  # fmt: skip
+                           progress=progress, pool=pool) for t in cfg.tasks}  # fmt: skip
     return ClosedLoopReport(config=asdict(cfg), tasks=results)
 
 
@@ -202,14 +230,16 @@ def checkpoint_hook(cfg: ClosedLoopConfig, *, embodiment: str, video_dir: str | 
                     device: str = "cpu", reports: list[tuple[int, ClosedLoopReport]] | None = None) -> Any:  # fmt: skip
     """A trainer ``on_checkpoint`` hook: every checkpoint runs in closed loop; ``eval/success/<task>`` and the
     other :meth:`ClosedLoopReport.metrics` go to the dashboard, the first GIF of each task as ``eval/video/<task>``.
-    ``reports`` collects ``(step, report)`` for the caller (a benchmark)."""
+    ``reports`` collects ``(step, report)`` for the caller (a benchmark). The environments are built once and
+    reused by every checkpoint's evaluation (``hook.pool``; ``hook.pool.close()`` when done)."""
+    pool = EnvPool()
 
     def hook(checkpoint: Path, step: int) -> dict[str, Any]:
         from omnisat_train.policy import Policy
 
         policy = Policy.from_pretrained(checkpoint, device=device)
         where = Path(video_dir) / f"step{step:06d}" if video_dir is not None else None
-        report = evaluate_closed_loop(policy, cfg, embodiment=embodiment, video_dir=where, progress=False)
+        report = evaluate_closed_loop(policy, cfg, embodiment=embodiment, video_dir=where, progress=False, pool=pool)
         if reports is not None:
             reports.append((step, report))
         out: dict[str, Any] = dict(report.metrics())
@@ -218,4 +248,5 @@ def checkpoint_hook(cfg: ClosedLoopConfig, *, embodiment: str, video_dir: str | 
                 out[f"eval/video/{name}"] = Path(r.videos[0])
         return out
 
+    hook.pool = pool  # type: ignore[attr-defined]
     return hook

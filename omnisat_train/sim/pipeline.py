@@ -51,8 +51,8 @@ class SimDataConfig:
     """Bins per state dimension (0: no state input)."""
     use_images: bool = True
     """Feed the camera frame (False: state only, to measure what vision adds)."""
-    vq_epochs: int = 20
-    """Epochs of the VQ-VAE fit over the demo keyframes."""
+    vq_epochs: float | None = None
+    """Epochs of the VQ-VAE fit over the demo keyframes (None: ``fit_vqvae``'s measured default)."""
 
 
 @dataclass

@@ -124,3 +124,41 @@ def test_serve_of_a_missing_checkpoint_is_one_line(tmp_path, capsys):
     assert main(["serve", str(tmp_path / "nope"), "--port", "0"]) == 2
     err = capsys.readouterr().err
     assert "omnisat-train serve: error:" in err and "Traceback" not in err
+
+
+def test_a_client_gets_a_chunk_from_the_served_checkpoint(checkpoint):
+    """The last step for real: ``python -m omnisat_train.serving`` on the workflow's checkpoint, a client on
+    loopback sends a camera frame and an instruction and gets a chunk in the robot's units."""
+    import os
+    import subprocess
+    import time
+
+    import numpy as np
+
+    from omnisat_train.serving import PolicyClient
+    from omnisat_train.serving.entry import READY_PREFIX
+
+    cmd = [sys.executable, "-m", "omnisat_train.serving", str(checkpoint), "--port", "0", "--threads", "1",
+           "--log-level", "WARNING"]  # fmt: skip
+    env = {**os.environ, "TOKENIZERS_PARALLELISM": "false", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        port, deadline = None, time.monotonic() + 120
+        while port is None and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            if line.startswith(READY_PREFIX):
+                port = int(line.rsplit(":", 1)[1])
+        assert port is not None, f"server did not start (exit {proc.poll()})"
+        with PolicyClient("127.0.0.1", port, timeout_s=60) as client:
+            (emb, io), = client.metadata["embodiments"].items()
+            h, w = io["image_size"]
+            frame = np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8)
+            reply = client.infer({"embodiment": emb, "instruction": "put the spoon in the pot",
+                                  "images": {io["camera_views"][0]: frame}})  # fmt: skip
+        assert reply["actions"].shape == (io["horizon"], io["action_dim"]) and reply["valid"]
+        assert np.isfinite(reply["actions"]).all() and reply["latency_s"] > 0
+    finally:
+        proc.kill()
+        proc.wait()
