@@ -2,6 +2,7 @@
 
     python -m benchmarks.closed_loop                       # full CPU run (see --help for the budget knobs)
     python -m benchmarks.closed_loop --quick               # plumbing only: a few steps, 2 episodes
+    python -m benchmarks.closed_loop --recipe metaworld_gpu --device cuda --demos 200 --steps 3000 --every 1000
 
 For each tokenizer (and seed): build the shards (cached under ``--work``), train the ``metaworld_cpu`` recipe for
 ``--steps`` with a checkpoint every ``--every`` steps, run every checkpoint in closed loop on ``--eval-episodes``
@@ -37,6 +38,8 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--execute-steps", type=int, default=8)
     p.add_argument("--no-images", action="store_true", help="state-only observations (what vision adds)")
+    p.add_argument("--recipe", default="metaworld_cpu", help="training recipe (metaworld_gpu on one GPU)")
+    p.add_argument("--device", default="cpu", help="where the closed-loop policy runs (cuda with metaworld_gpu)")
     p.add_argument("--no-bc", action="store_true", help="skip the MLP behaviour-cloning baseline")
     p.add_argument("--work", default=None, help="cache of demos / shards / runs (default runs/closed_loop)")
     p.add_argument("--out", default=str(RESULTS))
@@ -78,10 +81,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from threadpoolctl import threadpool_limits
 
     from benchmarks.closed_loop.bc import BCPolicy
-    from benchmarks.closed_loop.run import run_cell
+    from benchmarks.closed_loop.run import CellResult, run_cell
+    from omnisat_train.atomic import atomic_write_json
     from omnisat_train.data.spec_episodes import read_spec_episodes
     from omnisat_train.episodes.episode import Episode
-    from omnisat_train.sim.closed_loop import ClosedLoopConfig, evaluate_closed_loop
+    from omnisat_train.sim.closed_loop import ClosedLoopConfig, EnvPool, evaluate_closed_loop
     from omnisat_train.sim.demos import CAMERA_KEY, EMBODIMENT
     from omnisat_train.sim.pipeline import SimDataConfig, build_sim_data, embodiment_spec
 
@@ -99,12 +103,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                 videos_per_task=1 if a.quick else 2)  # fmt: skip
     videos = out / ("closed_loop_quick_videos" if a.quick else "closed_loop_videos")
     cells, t0 = [], time.perf_counter()
+    # One set of environments for every evaluation of the benchmark (each is ~115 MB; building one takes ~2-3 s).
+    pool = EnvPool()
     with threadpool_limits(1, "blas"):  # numpy's BLAS threads fight torch's on small machines
         for tok in a.tokenizers.split(","):
             artifacts = build_sim_data(work, data_cfg, tokenizer=tok, progress=not a.quick)
             for seed in (int(s) for s in a.seeds.split(",")):
+                done = work / "cells" / f"{tok}_seed{seed}_{a.steps}.json"  # a finished cell is reused
+                if done.is_file():
+                    cells.append(CellResult(**json.loads(done.read_text())))
+                    continue
                 cells.append(run_cell(artifacts, loop_cfg, tokenizer=tok, seed=seed, steps=a.steps, every=a.every,
-                                      run_root=work / "runs", quick=a.quick, video_dir=videos / tok))  # fmt: skip
+                                      run_root=work / "runs", quick=a.quick, video_dir=videos / tok,
+                                      recipe_name=a.recipe, device=a.device, pool=pool))  # fmt: skip
+                atomic_write_json(done, dataclasses.asdict(cells[-1]))
         bc = None
         if not a.no_bc:
             spec = embodiment_spec(work / "demos", data_cfg)
@@ -112,8 +124,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             policy = BCPolicy(eps, horizon=data_cfg.chunk_steps, stride=data_cfg.keyframe_stride_steps,
                               view=CAMERA_KEY.format(data_cfg.camera), embodiment=EMBODIMENT,
                               use_images=data_cfg.use_images, epochs=2 if a.quick else 60)  # fmt: skip
-            report = evaluate_closed_loop(policy, loop_cfg, embodiment=EMBODIMENT, progress=False)
+            report = evaluate_closed_loop(policy, loop_cfg, embodiment=EMBODIMENT, progress=False, pool=pool)
             bc = {t: r.success_rate for t, r in report.tasks.items()}
+    pool.close()
     result = {
         **info.metadata(),
         "quick": a.quick,

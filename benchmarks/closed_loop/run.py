@@ -30,11 +30,12 @@ class CellResult:
     """Training + closed-loop evaluations."""
 
 
-def recipe(artifacts: Any, *, tokenizer: str, seed: int, steps: int, every: int, run_root: Path, quick: bool):
-    """The ``metaworld_cpu`` recipe pointed at ``artifacts`` (a :class:`~omnisat_train.sim.pipeline.SimArtifacts`)."""
+def recipe(artifacts: Any, *, tokenizer: str, seed: int, steps: int, every: int, run_root: Path, quick: bool,
+           name: str = "metaworld_cpu"):  # fmt: skip
+    """Recipe ``name`` pointed at ``artifacts`` (a :class:`~omnisat_train.sim.pipeline.SimArtifacts`)."""
     from omnisat_train.training.registry import get_config
 
-    base = get_config("metaworld_cpu")
+    base = get_config(name)
     model = base.model
     if quick:
         model = dataclasses.replace(model, hidden_size=64, intermediate_size=128, num_hidden_layers=1)
@@ -51,7 +52,8 @@ def recipe(artifacts: Any, *, tokenizer: str, seed: int, steps: int, every: int,
 
 
 def run_cell(artifacts: Any, loop_cfg: Any, *, tokenizer: str, seed: int, steps: int, every: int, run_root: Path,
-             quick: bool, video_dir: Path | None) -> CellResult:  # fmt: skip
+             quick: bool, video_dir: Path | None, recipe_name: str = "metaworld_cpu", device: str = "cpu",
+             pool: Any = None) -> CellResult:  # fmt: skip
     """Train one run; every checkpoint is evaluated in closed loop by the trainer's ``on_checkpoint`` hook (the
     dashboard path), so ``eval/success/<task>`` is in the run's metrics too."""
     from omnisat_train.sim.closed_loop import checkpoint_hook
@@ -59,7 +61,7 @@ def run_cell(artifacts: Any, loop_cfg: Any, *, tokenizer: str, seed: int, steps:
     from omnisat_train.training.trainer import train
 
     cfg = recipe(artifacts, tokenizer=tokenizer, seed=seed, steps=steps, every=every, run_root=run_root,
-                 quick=quick)  # fmt: skip
+                 quick=quick, name=recipe_name)  # fmt: skip
     elapsed: dict[int, float] = {}
     clock = [0.0]
 
@@ -68,12 +70,14 @@ def run_cell(artifacts: Any, loop_cfg: Any, *, tokenizer: str, seed: int, steps:
         elapsed[out.step] = clock[0]
 
     reports: list[tuple[int, Any]] = []
-    hook = checkpoint_hook(loop_cfg, embodiment=EMBODIMENT, video_dir=video_dir, reports=reports)
+    hook = checkpoint_hook(loop_cfg, embodiment=EMBODIMENT, video_dir=video_dir, reports=reports, device=device,
+                           pool=pool)  # fmt: skip
     t0 = time.perf_counter()
     try:
         result = train(cfg, on_step=on_step, on_checkpoint=hook)
     finally:
-        hook.pool.close()
+        if pool is None:
+            hook.pool.close()
     cell = CellResult(tokenizer=tokenizer, seed=seed, loss_start=result.summary.get("loss_start", float("nan")),
                       loss_end=result.summary.get("loss_end", float("nan")))  # fmt: skip
     for step, report in reports:

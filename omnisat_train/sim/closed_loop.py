@@ -45,8 +45,9 @@ class ClosedLoopConfig:
     """Actions of each predicted chunk executed before re-planning (at most the chunk length)."""
     max_steps: int = 200
     """Step limit per episode (the experts need 40–95 steps on the default tasks)."""
-    batch_size: int = 25
-    """Episodes run in lockstep (one ``generate`` per re-plan for all of them)."""
+    batch_size: int = 10
+    """Episodes run in lockstep (one ``generate`` per re-plan for all of them). Each is a MuJoCo environment of
+    ~115 MB kept for reuse (:class:`EnvPool`): 3 tasks x 10 is ~3.5 GB."""
     videos_per_task: int = 2
     """Episodes of each task saved as GIFs (0: none)."""
     image_size: int = 64
@@ -227,12 +228,13 @@ def evaluate_closed_loop(policy: Any, cfg: ClosedLoopConfig, *, embodiment: str,
 
 
 def checkpoint_hook(cfg: ClosedLoopConfig, *, embodiment: str, video_dir: str | Path | None = None,
-                    device: str = "cpu", reports: list[tuple[int, ClosedLoopReport]] | None = None) -> Any:  # fmt: skip
+                    device: str = "cpu", reports: list[tuple[int, ClosedLoopReport]] | None = None,
+                    pool: EnvPool | None = None) -> Any:  # fmt: skip
     """A trainer ``on_checkpoint`` hook: every checkpoint runs in closed loop; ``eval/success/<task>`` and the
     other :meth:`ClosedLoopReport.metrics` go to the dashboard, the first GIF of each task as ``eval/video/<task>``.
     ``reports`` collects ``(step, report)`` for the caller (a benchmark). The environments are built once and
-    reused by every checkpoint's evaluation (``hook.pool``; ``hook.pool.close()`` when done)."""
-    pool = EnvPool()
+    reused by every checkpoint's evaluation (``pool``, or the hook's own ``hook.pool``: close it when done)."""
+    pool = EnvPool() if pool is None else pool
 
     def hook(checkpoint: Path, step: int) -> dict[str, Any]:
         from omnisat_train.policy import Policy

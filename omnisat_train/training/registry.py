@@ -115,6 +115,32 @@ _register(
 
 _register(
     RecipeConfig(
+        name="metaworld_gpu",
+        # The same closed-loop benchmark on one GPU (`python -m benchmarks.closed_loop --recipe metaworld_gpu
+        # --device cuda`): a ~25 M-parameter Emu3 on frames + state, bf16, 32 rows of 2048 tokens per step.
+        model=ModelConfig(
+            vocab_size=2048,
+            hidden_size=512,
+            intermediate_size=1536,
+            num_hidden_layers=8,
+            num_attention_heads=8,
+            num_key_value_heads=4,
+            max_position_embeddings=2048,
+            dtype="float32",
+            attn_implementation="sdpa",
+        ),
+        data=DataConfig(mixture="runs/metaworld/shards/omnisat/mixture.yaml",
+                        shard_dir="runs/metaworld/shards/omnisat", seq_len=2048, num_workers=2, max_frames=1),
+        train=TrainConfig(lr=5e-4, global_batch_size=32, micro_batch_size=32, mixed_precision="bf16",
+                          max_steps=3000, warmup_steps=100, seed=0),
+        eval=EvalConfig(every_steps=0, holdout_episodes=4),
+        checkpoint=CheckpointConfig(every_steps=1000, keep_last=4),
+        logging=LoggingConfig(every_steps=50),
+    )
+)
+
+_register(
+    RecipeConfig(
         name="emu3_8b",
         # The paper's fine-tune: AdamW 5e-5, 256 rows per step, cosine with one warmup epoch, 10 epochs,
         # λ_vis 0.3, robot:human 4:1. Launch with launch/accelerate_8gpu_zero2.yaml (or zero3 / multinode).

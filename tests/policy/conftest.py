@@ -1,40 +1,8 @@
-"""A tiny model trained 2 steps on the smoke data (as tests/training/test_trainer.py trains), shared by the
-policy tests of the session."""
+"""The policy tests share the session's tiny 2-step smoke checkpoint (``policy_run`` in tests/conftest.py)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
-
-
-def train_tiny_run(base: Path) -> Path:
-    """The run directory of a 2-step cpu_smoke run under ``base`` (built once per session, then reused)."""
-    from omnisat_train.smoke.build import build_smoke_shards
-    from omnisat_train.smoke.prepare import with_smoke_data
-    from omnisat_train.training import trainer
-    from omnisat_train.training.checkpoint import find_latest_checkpoint
-    from omnisat_train.training.registry import parse_cli
-
-    smoke, out = base / "omnisat_smoke", base / "policy_out"
-    run = out / "tiny"
-    if find_latest_checkpoint(run) is not None:
-        return run
-    build_smoke_shards(smoke)
-    cfg = with_smoke_data(parse_cli([
-        "--output_dir", str(out), "--run_name", "tiny", "--data.shard_dir", str(smoke), "--train.max_steps", "2",
-        "--train.micro_batch_size", "2", "--train.global_batch_size", "4", "--train.warmup_steps", "1",
-        "--eval.every_steps", "0", "--eval.holdout_episodes", "1", "--checkpoint.every_steps", "2",
-        "--logging.every_steps", "1", "--logging.wandb_mode", "offline", "--data.seq_len", "512",
-    ]))  # fmt: skip
-    result = trainer.train(cfg)
-    assert result.status == "completed" and result.checkpoint is not None
-    return run
-
-
-@pytest.fixture(scope="session")
-def policy_run(tmp_path_factory) -> Path:
-    return train_tiny_run(tmp_path_factory.getbasetemp())
 
 
 @pytest.fixture(scope="module", autouse=True)
