@@ -41,6 +41,8 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--recipe", default="metaworld_cpu", help="training recipe (metaworld_gpu on one GPU)")
     p.add_argument("--device", default="cpu", help="where the closed-loop policy runs (cuda with metaworld_gpu)")
     p.add_argument("--no-bc", action="store_true", help="skip the MLP behaviour-cloning baseline")
+    p.add_argument("--diagnose-episodes", type=int, default=5,
+                   help="unseen expert episodes per task for the open-loop error of each final policy (0: off)")
     p.add_argument("--work", default=None, help="cache of demos / shards / runs (default runs/closed_loop)")
     p.add_argument("--out", default=str(RESULTS))
     p.add_argument("--name", default=None, help="result file stem (default closed_loop, closed_loop_quick)")
@@ -59,6 +61,39 @@ def _table(cells: list[Any], bc: dict[str, float] | None, tasks: list[str]) -> s
     if bc is not None:
         rows.append("| MLP BC (calibration) | 0 | - | - | " + " | ".join(f"{bc[t]:.2f}" for t in tasks)
                     + f" | {np.mean([bc[t] for t in tasks]):.2f} | - | - |")  # fmt: skip
+    return "\n".join(rows)
+
+
+def _diagnose(a: argparse.Namespace, cells: list[Any], work: Path, data_cfg: Any, bc: Any,
+              tasks: list[str]) -> dict[str, dict[str, float]]:  # fmt: skip
+    """Open-loop chunk error on unseen expert episodes: each final token policy, the BC baseline, a constant."""
+    from benchmarks.closed_loop.diagnose import constant_mae, open_loop_mae, validation_episodes
+    from omnisat_train.data.spec_episodes import read_spec_episodes
+    from omnisat_train.episodes.episode import Episode
+    from omnisat_train.policy import Policy
+    from omnisat_train.sim.demos import CAMERA_KEY, EMBODIMENT
+    from omnisat_train.sim.pipeline import embodiment_spec
+
+    eps = validation_episodes(tasks, a.diagnose_episodes, image_size=data_cfg.image_size, camera=data_cfg.camera)
+    kw = {"embodiment": EMBODIMENT, "view": CAMERA_KEY.format(data_cfg.camera), "horizon": data_cfg.chunk_steps,
+          "stride": data_cfg.keyframe_stride_steps, "use_images": data_cfg.use_images}  # fmt: skip
+    out = {}
+    for c in cells:
+        if c.steps:
+            ckpt = work / "runs" / f"{c.tokenizer}_seed{c.seed}" / "checkpoints" / f"{c.steps[-1]:06d}"
+            out[f"{c.tokenizer} s{c.seed}"] = open_loop_mae(Policy.from_pretrained(ckpt, device=a.device), eps, **kw)
+    if bc is not None:
+        out["MLP BC"] = open_loop_mae(bc, eps, **kw)
+    train = [e for e in read_spec_episodes(embodiment_spec(work / "demos", data_cfg)) if isinstance(e, Episode)]
+    out["constant (median action)"] = constant_mae(np.concatenate([e.actions for e in train]), eps,
+                                                   horizon=kw["horizon"], stride=kw["stride"])  # fmt: skip
+    return out
+
+
+def _mae_table(mae: dict[str, dict[str, float]], tasks: list[str]) -> str:
+    rows = ["", "", "Open-loop chunk MAE on unseen expert episodes (action units; lower is better):", "",
+            "| policy | " + " | ".join(tasks) + " |", "|" + "---|" * (len(tasks) + 1)]  # fmt: skip
+    rows += [f"| {name} | " + " | ".join(f"{m[t]:.3f}" for t in tasks) + " |" for name, m in mae.items()]
     return "\n".join(rows)
 
 
@@ -94,6 +129,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     tasks = a.tasks.split(",")
     if a.quick:
         a.demos, a.steps, a.every, a.eval_episodes = min(a.demos, 3), min(a.steps, 2), min(a.every, 2), 2
+        a.diagnose_episodes = min(a.diagnose_episodes, 1)
     work = Path(a.work or (tempfile.mkdtemp(prefix="closed_loop_") if a.quick else "runs/closed_loop"))
     out = Path(a.out)
     data_cfg = SimDataConfig(tasks=tuple(tasks), episodes_per_task=a.demos, use_images=not a.no_images,
@@ -126,6 +162,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                               use_images=data_cfg.use_images, epochs=2 if a.quick else 60)  # fmt: skip
             report = evaluate_closed_loop(policy, loop_cfg, embodiment=EMBODIMENT, progress=False, pool=pool)
             bc = {t: r.success_rate for t, r in report.tasks.items()}
+        open_loop = None
+        if a.diagnose_episodes:
+            open_loop = _diagnose(a, cells, work, data_cfg, policy if bc is not None else None, tasks)
     pool.close()
     result = {
         **info.metadata(),
@@ -135,12 +174,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "steps": a.steps,
         "cells": [dataclasses.asdict(c) for c in cells],
         "bc": bc,
+        "open_loop_mae": open_loop,
         "seconds": round(time.perf_counter() - t0, 1),
     }
     name = a.name or ("closed_loop_quick" if a.quick else "closed_loop")
-    write_results(out, name, result, _table(cells, bc, tasks))
+    table = _table(cells, bc, tasks) + (_mae_table(open_loop, tasks) if open_loop else "")
+    write_results(out, name, result, table)
     _plot(cells, tasks, out / f"{name}_success.png")
-    print(_table(cells, bc, tasks))
+    print(table)
     print(json.dumps({"seconds": result["seconds"], "out": str(out)}))
     return result
 

@@ -47,6 +47,7 @@ def recipe(artifacts: Any, *, tokenizer: str, seed: int, steps: int, every: int,
         train=dataclasses.replace(base.train, max_steps=steps, seed=seed, warmup_steps=min(base.train.warmup_steps,
                                                                                            max(1, steps // 10))),
         checkpoint=dataclasses.replace(base.checkpoint, every_steps=every, keep_last=100),
+        eval=dataclasses.replace(base.eval, holdout_episodes=1) if quick else base.eval,
         output_dir=str(run_root), run_name=f"{tokenizer}_seed{seed}",
     )  # fmt: skip
 

@@ -105,7 +105,7 @@ def fit_tokenizer(name: str, episodes: list[np.ndarray], chunk_steps: int, out: 
 def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = "omnisat",
                    progress: bool = True) -> SimArtifacts:  # fmt: skip
     """Build (or reuse) everything a Meta-World training run needs with action tokenizer ``tokenizer``."""
-    from transformers import Emu3VQVAE, PreTrainedTokenizerFast
+    from transformers import PreTrainedTokenizerFast
 
     from omnisat_train.core.vision import VQImageEncoder
     from omnisat_train.data.pretokenize import pretokenize
@@ -127,13 +127,13 @@ def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = 
     vq_dir = root / "vqvae"
     frames = None
     if cfg.use_images:
-        if not (vq_dir / "config.json").is_file():
-            from omnisat_train.data.vq_fit import fit_vqvae
+        from omnisat_train.data.vq_fit import fit_vqvae, load_fitted_vqvae
 
+        if not (vq_dir / "config.json").is_file():
             keyframes = np.concatenate([e.frames[:: cfg.keyframe_stride_steps, 0] for e in episodes])
             fit_vqvae(keyframes, vq_dir, epochs=cfg.vq_epochs, progress=progress)
-        frames = VQImageEncoder(Emu3VQVAE.from_pretrained(vq_dir).eval())
-    codebook = frames.model.config.codebook_size if frames is not None else None
+        frames = VQImageEncoder(load_fitted_vqvae(vq_dir))  # checksums + fingerprint checked
+    codebook = frames.codebook_size if frames is not None else None
 
     text_dir = root / "text_tokenizer"
     if not (text_dir / "tokenizer.json").is_file():
