@@ -102,6 +102,20 @@ def fit_tokenizer(name: str, episodes: list[np.ndarray], chunk_steps: int, out: 
     return tok
 
 
+def _check_demos(demos: Path, cfg: SimDataConfig) -> None:
+    """A reused work folder must hold the demonstrations ``cfg`` asks for (they are cached, never re-recorded)."""
+    path = demos / "meta" / "omnisat_demos.json"
+    if not path.is_file():
+        return
+    rec = json.loads(path.read_text())
+    want = {"tasks": sorted(cfg.tasks), "episodes": cfg.episodes_per_task, "action_noise": cfg.action_noise,
+            "image_size": cfg.image_size, "camera": cfg.camera}  # fmt: skip
+    got = {"tasks": sorted(rec["tasks"]), "episodes": min(t["kept"] for t in rec["tasks"].values()),
+           "action_noise": rec["action_noise"], "image_size": rec["image_size"], "camera": rec["camera"]}  # fmt: skip
+    if got != want:
+        raise ValueError(f"{demos}: recorded with {got}, this run asks for {want}; use another work folder")
+
+
 def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = "omnisat",
                    progress: bool = True) -> SimArtifacts:  # fmt: skip
     """Build (or reuse) everything a Meta-World training run needs with action tokenizer ``tokenizer``."""
@@ -121,6 +135,7 @@ def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = 
     if not (demos / "meta" / "info.json").is_file():
         record_demos(cfg.tasks, cfg.episodes_per_task, demos, image_size=cfg.image_size, camera=cfg.camera,
                      action_noise=cfg.action_noise, progress=progress)  # fmt: skip
+    _check_demos(demos, cfg)
     spec = embodiment_spec(demos, cfg)
     episodes = [e for e in read_spec_episodes(spec) if isinstance(e, Episode)]
 
