@@ -37,3 +37,28 @@ def test_quick_benchmark_writes_results_and_logs_success(tmp_path):
     assert "eval/success/reach-v3" in at2 and at2["eval/video/reach-v3"].endswith(".gif")
     # The demos are a LeRobot dataset; the work folder is reused (the second tokenizer did not re-record).
     assert (tmp_path / "w" / "demos" / "meta" / "info.json").is_file()
+
+    # The same checkpoint through the CLI: closed-loop eval (one short episode) writes its metrics next to it.
+    from omnisat_train.cli import main as cli
+
+    run = tmp_path / "w" / "runs" / "omnisat_seed0"
+    assert cli(["eval", str(run), "--mode", "sim", "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "16",
+                "--videos", str(tmp_path / "gifs")]) == 0  # fmt: skip
+    written = json.loads((run / "checkpoints" / "000002" / "eval_sim.json").read_text())
+    assert written["mode"] == "sim" and 0.0 <= written["metrics"]["eval/success/reach-v3"] <= 1.0
+    assert list((tmp_path / "gifs").glob("reach-v3_ep000_*.gif"))
+
+
+def test_cli_records_demos_as_a_lerobot_dataset(tmp_path, capsys):
+    from omnisat_train.cli import main as cli
+    from omnisat_train.episodes.lerobot import read_lerobot
+    from omnisat_train.sim.pipeline import _layout
+
+    out = tmp_path / "demos"
+    assert cli(["sim", "demos", "--tasks", "reach-v3", "--episodes", "1", "--out", str(out)]) == 0
+    assert "next: omnisat-train tokenizer fit" in capsys.readouterr().out
+    (ep,) = read_lerobot(out, embodiment="metaworld", layout=_layout(), image_keys=["observation.images.corner"],
+                         state_keys=["observation.state"])  # fmt: skip
+    assert ep.instruction == "reach the red goal position" and ep.frames.shape[1:] == (1, 64, 64, 3)
+    assert ep.state.shape == (len(ep), 10) and ep.fps == 80.0
+    assert cli(["sim", "demos", "--tasks", "reach-v9", "--episodes", "1", "--out", str(tmp_path / "x")]) == 2
