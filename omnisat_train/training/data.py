@@ -169,12 +169,21 @@ def locate_vqvae(mixture: Mixture, data_root: str | Path, explicit: str | Path |
 
 
 def _vq_dir_fingerprint(path: Path) -> str:
-    from transformers import Emu3VQVAE
+    """The fingerprint of a saved VQ model, built with the plain constructor + its safetensors: the trainer runs
+    this under ZeRO-3, where ``from_pretrained`` would build the model under ``zero.Init`` (partitioned, empty
+    parameters) and fail initializing them."""
+    from safetensors.torch import load_file
+    from transformers import Emu3VQVAE, Emu3VQVAEConfig
 
     from omnisat_train.core.vision import VQImageEncoder
     from omnisat_train.data.tokenization import vq_fingerprint
 
-    return vq_fingerprint(VQImageEncoder(Emu3VQVAE.from_pretrained(path).eval()))
+    model = Emu3VQVAE(Emu3VQVAEConfig.from_pretrained(path))
+    weights = path / "model.safetensors"
+    if not weights.is_file():
+        raise ValueError(f"{path}: no model.safetensors (a VQ model folder written by save_pretrained)")
+    model.load_state_dict(load_file(str(weights)), strict=True)
+    return vq_fingerprint(VQImageEncoder(model.eval()))
 
 
 def _visual_token_count(text_tokenizer: Any) -> int:
