@@ -172,13 +172,15 @@ def _vq_dir_fingerprint(path: Path) -> str:
     """The fingerprint of a saved VQ model, built with the plain constructor + its safetensors: the trainer runs
     this under ZeRO-3, where ``from_pretrained`` would build the model under ``zero.Init`` (partitioned, empty
     parameters) and fail initializing them."""
+    import torch
     from safetensors.torch import load_file
     from transformers import Emu3VQVAE, Emu3VQVAEConfig
 
     from omnisat_train.core.vision import VQImageEncoder
     from omnisat_train.data.tokenization import vq_fingerprint
 
-    model = Emu3VQVAE(Emu3VQVAEConfig.from_pretrained(path))
+    with torch.random.fork_rng(devices=[]):  # the constructor's random init must not move the run's seeded RNG
+        model = Emu3VQVAE(Emu3VQVAEConfig.from_pretrained(path))
     weights = path / "model.safetensors"
     if not weights.is_file():
         raise ValueError(f"{path}: no model.safetensors (a VQ model folder written by save_pretrained)")
