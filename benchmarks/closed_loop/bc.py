@@ -15,14 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-
-@dataclass
-class BCOutput:
-    actions: np.ndarray
-    valid: bool = True
-    num_tokens: int = 0
-    latency_s: float = 0.0
-    repairs: str = ""
+from omnisat_train.policy import PolicyOutput
 
 
 @dataclass
@@ -66,7 +59,7 @@ class BCPolicy:
                 loss.backward()
                 opt.step()
         self.train_seconds = time.perf_counter() - t0
-        self.final_loss = float(loss)
+        self.final_loss = loss.item()
         self.net.eval()
 
     def _features(self, state: np.ndarray, images: np.ndarray | None) -> np.ndarray:
@@ -75,11 +68,12 @@ class BCPolicy:
         return np.concatenate(parts, axis=1).astype(np.float32)
 
     @torch.no_grad()
-    def infer_batch(self, observations: list[dict[str, Any]]) -> list[BCOutput]:
+    def infer_batch(self, observations: list[dict[str, Any]]) -> list[PolicyOutput]:
         t0 = time.perf_counter()
         state = np.stack([o["state"] for o in observations])
         images = np.stack([o["images"][self.view] for o in observations]) if self.use_images else None
         out = self.net(torch.as_tensor(self._features(state, images))).numpy().reshape(len(observations),
                                                                                       self.horizon, -1)  # fmt: skip
         dt = (time.perf_counter() - t0) / len(observations)
-        return [BCOutput(actions=a, latency_s=dt) for a in out]
+        # A chunk is not a token packet: always valid, 0 tokens; latency is the per-observation share of the call.
+        return [PolicyOutput(actions=a, valid=True, num_tokens=0, latency_s=dt) for a in out]

@@ -355,7 +355,9 @@ class Trainer:
             for key, value in out.items():
                 if isinstance(value, str | Path):
                     self.logger.log_video(key, value, self.progress.step)
-            self.logger.log({k: v for k, v in out.items() if not isinstance(v, str | Path)}, self.progress.step)
+            numbers = {k: v for k, v in out.items() if not isinstance(v, str | Path)}
+            if numbers:
+                self.logger.log(numbers, self.progress.step)
 
     def _finish(self, result: TrainResult) -> TrainResult:
         """The final evaluation (a completed run that trained), the final checkpoint, the summary."""

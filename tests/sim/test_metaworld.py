@@ -11,6 +11,7 @@ import omnisat_train.sim  # noqa: F401  (sets MUJOCO_GL before MuJoCo is importe
 
 pytest.importorskip("metaworld")
 
+from omnisat_train.policy import PolicyOutput
 from omnisat_train.sim.closed_loop import ClosedLoopConfig, evaluate_closed_loop
 from omnisat_train.sim.metaworld import STATE_DIMS, MetaWorldTask
 
@@ -43,14 +44,6 @@ def test_expert_solves_reach():
 
 
 @dataclass
-class _Out:
-    actions: np.ndarray
-    valid: bool = True
-    num_tokens: int = 3
-    latency_s: float = 0.0
-
-
-@dataclass
 class _IO:
     camera_views: tuple[str, ...] = ("observation.images.corner",)
     state_dim: int = len(STATE_DIMS)
@@ -70,7 +63,7 @@ class ReachFromState:
             assert o["images"]["observation.images.corner"].shape == (32, 32, 3)
             s = o["state"]
             delta = np.clip(5.0 * (s[7:10] - s[0:3]), -1, 1)
-            outs.append(_Out(np.tile(np.r_[delta, 0.0], (16, 1)).astype(np.float32)))
+            outs.append(PolicyOutput(np.tile(np.r_[delta, 0.0], (16, 1)).astype(np.float32), True, 3, 0.0))
         return outs
 
 
