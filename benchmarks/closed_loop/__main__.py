@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.common import RESULTS, RunInfo, pyplot, save_figure, write_results
+from omnisat_train.sim.pipeline import SimDataConfig
 
 
 def _args(argv: list[str] | None) -> argparse.Namespace:
@@ -38,6 +39,9 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--execute-steps", type=int, default=8)
     p.add_argument("--no-images", action="store_true", help="state-only observations (what vision adds)")
+    p.add_argument("--state-bins", type=int, default=SimDataConfig.state_bins, help="bins per state dimension")
+    p.add_argument("--state-digits", action="store_true",
+                   help="the state as digits (~4 tokens per dimension, pi0-FAST's way) instead of one state token each")
     p.add_argument("--recipe", default="metaworld_cpu", help="training recipe (metaworld_gpu on one GPU)")
     p.add_argument("--device", default="cpu", help="where the closed-loop policy runs (cuda with metaworld_gpu)")
     p.add_argument("--no-bc", action="store_true", help="skip the MLP behaviour-cloning baseline")
@@ -122,7 +126,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from omnisat_train.episodes.episode import Episode
     from omnisat_train.sim.closed_loop import ClosedLoopConfig, EnvPool, evaluate_closed_loop
     from omnisat_train.sim.demos import CAMERA_KEY, EMBODIMENT
-    from omnisat_train.sim.pipeline import SimDataConfig, build_sim_data, embodiment_spec
+    from omnisat_train.sim.pipeline import build_sim_data, embodiment_spec
 
     a = _args(argv)
     info = RunInfo.start()
@@ -133,7 +137,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     work = Path(a.work or (tempfile.mkdtemp(prefix="closed_loop_") if a.quick else "runs/closed_loop"))
     out = Path(a.out)
     data_cfg = SimDataConfig(tasks=tuple(tasks), episodes_per_task=a.demos, use_images=not a.no_images,
-                             vq_epochs=1 if a.quick else SimDataConfig.vq_epochs)  # fmt: skip
+                             state_bins=a.state_bins, state_tokens=not a.state_digits, vq_epochs=1 if a.quick else SimDataConfig.vq_epochs)  # fmt: skip
     loop_cfg = ClosedLoopConfig(tasks=tuple(tasks), episodes=a.eval_episodes, execute_steps=a.execute_steps,
                                 max_steps=40 if a.quick else ClosedLoopConfig.max_steps,
                                 videos_per_task=1 if a.quick else 2)  # fmt: skip

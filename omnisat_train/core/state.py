@@ -1,16 +1,23 @@
-"""Proprioceptive state as text tokens, the way pi0-FAST feeds it: per-dimension bins written as numbers.
+"""Proprioceptive state as tokens: per-dimension bins, one token per bin or written as numbers (pi0-FAST).
 
 A frame's state (joint / end-effector / gripper readings, ``[S]`` floats) is clipped to a robust per-dimension
 range fitted on the dataset (1st..99th percentile, widened by 5% of the range so a rare extreme still lands in an
-end bin, not outside), cut into ``bins`` equal bins, and written as ``"12 200 7 ..."``; the model's own text
-tokenizer turns that into ids. The ids sit between a frame's views and its action packet and are context only
-(never a loss target). Text digits need no new embedding rows, work with any decoder, and keep one vocabulary
-for training and serving; the price is ~3–4 ids per dimension, so keep ``S`` to what the task needs.
+end bin, not outside) and cut into ``bins`` equal bins. The ids sit between a frame's views and its action packet
+and are context only (never a loss target). Two ways to write a bin, chosen by the text tokenizer:
+
+- **State tokens** (when the tokenizer holds ``<|state 0000|>`` .. ``<|state {bins-1}|>``, see
+  :func:`add_state_tokens`): one id per dimension, ``S`` ids per frame. Their embedding rows start on a line from
+  the lowest bin to the highest (:func:`init_state_embeddings`), so neighbouring bins start as neighbours.
+- **Digits** (any other tokenizer): ``"12 200 7 ..."`` through the model's own text tokenizer, as pi0-FAST does;
+  no new rows, but ~3–4 ids per dimension, and a small model must learn place value before it can use them.
+
+Measured in Meta-World (``docs/closed_loop.md``): state tokens train the same small policy to a lower open-loop
+error at a fraction of the prompt length, so :mod:`omnisat_train.sim` uses them.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,6 +26,8 @@ import numpy as np
 STATE_STATS_VERSION = 1
 #: Name of the quantizer's json next to an embodiment's shards and in a checkpoint (``state_stats/<emb>.json``).
 STATE_STATS_FILE = "state_stats.json"
+#: One token per state bin (plain added tokens, like Emu3's visual tokens).
+STATE_TOKEN = "<|state {:04d}|>"
 
 
 @dataclass(frozen=True)
@@ -73,8 +82,20 @@ class StateQuantizer:
         return (lo + (np.asarray(bins) + 0.5) / self.bins * (hi - lo)).astype(np.float32)
 
     def text(self, state: np.ndarray) -> str:
-        """One ``[S]`` state -> ``"12 200 7"``, what the text tokenizer encodes."""
+        """One ``[S]`` state -> ``"12 200 7"``, what a tokenizer without state tokens encodes."""
         return " ".join(str(int(b)) for b in self.quantize(np.asarray(state).reshape(-1)))
+
+    def token_ids(self, text_tokenizer: Any, states: Sequence[np.ndarray]) -> list[list[int]]:
+        """Text-tokenizer ids of each ``[S]`` state: one state token per dimension when the tokenizer holds
+        them (:func:`state_token_lookup`), else the digits of :meth:`text`. Pretokenization and serving both
+        call this, so a policy always sees its state the way it was trained."""
+        if not len(states):
+            return []
+        lookup = state_token_lookup(text_tokenizer, self.bins)
+        if lookup is not None:
+            return [lookup[self.quantize(np.asarray(s).reshape(-1))].tolist() for s in states]
+        texts = [self.text(s) for s in states]
+        return [list(x) for x in text_tokenizer(texts, add_special_tokens=False)["input_ids"]]
 
     def to_dict(self) -> dict[str, Any]:
         return {"format_version": STATE_STATS_VERSION, "low": list(self.low), "high": list(self.high),
@@ -88,3 +109,70 @@ class StateQuantizer:
             return cls(tuple(float(x) for x in d["low"]), tuple(float(x) for x in d["high"]), int(d["bins"]))
         except (KeyError, TypeError) as e:
             raise ValueError(f"state stats lack or mistype a field ({e})") from None
+
+
+# ------------------------------------------------------------------------------------------------ state tokens
+def add_state_tokens(text_tokenizer: Any, bins: int) -> None:
+    """Register ``<|state 0000|>`` .. for ``bins`` bins with an HF text tokenizer (appended after its vocabulary).
+
+    The model needs embedding rows for them: a random model built from a config sized to ``len(tokenizer)``
+    has them; for a pretrained decoder resize its embeddings to ``len(tokenizer)`` before ``add_action_tokens``
+    (which refuses a tokenizer longer than the model). Already present: nothing changes."""
+    if state_token_lookup(text_tokenizer, bins) is not None:
+        return
+    from tokenizers import AddedToken
+
+    text_tokenizer.add_tokens([AddedToken(STATE_TOKEN.format(i), special=False, normalized=False)
+                               for i in range(bins)])  # fmt: skip
+
+
+def state_token_lookup(text_tokenizer: Any, bins: int) -> np.ndarray | None:
+    """``[bins]`` ids of the state tokens, or ``None`` when the tokenizer has none; a tokenizer holding some but
+    not all of them (another bin count) is an error, not a silent fallback to digits."""
+    names = [STATE_TOKEN.format(i) for i in range(bins + 1)]
+    ids = text_tokenizer.convert_tokens_to_ids(names)
+    unk = getattr(text_tokenizer, "unk_token_id", None)
+    known = [i is not None and i != unk for i in ids]
+    if not known[0]:
+        return None
+    if not all(known[:bins]) or known[bins]:
+        have = sum(1 for name in text_tokenizer.get_vocab() if name.startswith("<|state "))
+        raise ValueError(f"the text tokenizer holds {have} state tokens, the state quantizer has {bins} bins")
+    return np.asarray(ids[:bins], dtype=np.int64)
+
+
+def state_token_count(text_tokenizer: Any) -> int:
+    """How many state tokens the tokenizer holds (0: none; a gap in their numbering is an error)."""
+    bins = sum(1 for name in text_tokenizer.get_vocab() if name.startswith("<|state "))
+    if bins:
+        state_token_lookup(text_tokenizer, bins)  # numbered 0 .. bins-1, nothing else
+    return bins
+
+
+def init_state_embeddings(model: Any, text_tokenizer: Any, *, seed: int = 0) -> bool:
+    """Put the state tokens' input-embedding rows on a line from the lowest bin to the highest.
+
+    Bin ``k`` starts at ``(1 - u)·a + u·b`` (``u = k / (bins - 1)``; ``a``, ``b`` random, at the scale of the
+    existing rows): neighbouring bins start as neighbours, so a value the training data holds rarely is read
+    like its neighbours from the first step. Returns False when the tokenizer has no state tokens. Call it on
+    the unwrapped model before ``accelerator.prepare`` (under ZeRO-3 the rows are gathered)."""
+    import torch
+
+    from omnisat_train.core.vocab import _gathered
+
+    bins = state_token_count(text_tokenizer)
+    if bins < 2:
+        return False
+    lookup = state_token_lookup(text_tokenizer, bins)
+    weight = model.get_input_embeddings().weight
+    with _gathered([weight]), torch.no_grad():
+        if int(lookup.max()) >= weight.shape[0]:
+            raise ValueError(f"state token id {int(lookup.max())} is beyond the model's {weight.shape[0]} rows")
+        g = torch.Generator().manual_seed(seed)
+        scale = float(weight.float().std())
+        ends = torch.randn(2, weight.shape[1], generator=g) * scale
+        u = torch.linspace(0.0, 1.0, bins).unsqueeze(1)
+        rows = (1 - u) * ends[0] + u * ends[1]
+        weight[torch.as_tensor(lookup)] = rows.to(weight.dtype)
+    return True
+

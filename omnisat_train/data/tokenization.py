@@ -169,8 +169,7 @@ def tokenize_episodes(
     if spec.state_bins:
         if state is None:
             raise ValueError(f"embodiment {spec.name!r} feeds state (state_bins) but no state quantizer was given")
-        state_texts = [state.text(ep.state[t]) for ep, st in zip(episodes, starts) for t in st]
-        state_ids = state_token_ids(tok.text, state_texts)
+        state_ids = state.token_ids(tok.text, [ep.state[t] for ep, st in zip(episodes, starts) for t in st])
 
     out, c, g = [], 0, 0
     nv = len(spec.camera_views)
@@ -198,13 +197,6 @@ def tokenize_episodes(
             )
         )
     return out
-
-
-def state_token_ids(text_tokenizer: Any, texts: Sequence[str]) -> list[list[int]]:
-    """Text ids of state strings (:meth:`StateQuantizer.text`), the one call pretokenization and serving share."""
-    if not texts:
-        return []
-    return [list(x) for x in text_tokenizer(list(texts), add_special_tokens=False)["input_ids"]]
 
 
 # --------------------------------------------------------------------------------------------- loading

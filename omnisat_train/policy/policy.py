@@ -34,7 +34,6 @@ from omnisat_train.core.sequence import SampleBuilder
 from omnisat_train.core.state import StateQuantizer
 from omnisat_train.core.vision import ImageLayout, VQImageEncoder
 from omnisat_train.core.vocab import ACTION_VOCAB_FILE, ActionVocab
-from omnisat_train.data.tokenization import state_token_ids
 from omnisat_train.policy.config import POLICY_CONFIG, EmbodimentIO, PolicyConfig, PolicyLoadError
 from omnisat_train.policy.observation import Observation, check_observation
 from omnisat_train.training.checkpoint import MANIFEST, PRETRAINED_MODEL, find_latest_checkpoint
@@ -227,10 +226,11 @@ class Policy:
 
     def _state_ids(self, checked: Sequence[Observation]) -> list[list[int] | None]:
         """Per observation, its state's text ids (the same quantizer and text call as pretokenization)."""
-        texts = {i: self.state_quantizers[o.embodiment].text(o.state) for i, o in enumerate(checked)
-                 if o.state is not None}  # fmt: skip
-        ids = dict(zip(texts, state_token_ids(self.text_tokenizer, list(texts.values())), strict=True))
-        return [ids.get(i) for i in range(len(checked))]
+        out: list[list[int] | None] = [None] * len(checked)
+        for i, o in enumerate(checked):
+            if o.state is not None:
+                out[i] = self.state_quantizers[o.embodiment].token_ids(self.text_tokenizer, [o.state])[0]
+        return out
 
     def _encode_frames(self, checked: Sequence[Observation]) -> list[list[np.ndarray]]:
         """Per observation, its views' VQ grids; one encode call for all frames of the batch (one size each)."""

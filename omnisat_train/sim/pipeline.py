@@ -6,7 +6,7 @@ is written atomically, so a killed build resumes at the part it was in)::
     out_dir/
         demos/                      LeRobot v3.0 dataset of expert episodes (frames, state, actions, instructions)
         vqvae/                      Emu3 VQ-VAE fitted on the demo frames (+ vq_fit_report.json)
-        text_tokenizer/             byte-level BPE on the instructions + Emu3 specials + visual tokens
+        text_tokenizer/             byte-level BPE on the instructions + Emu3 specials + visual (+ state) tokens
         tokenizers/<name>/          one action tokenizer per name (OmniSAT, FAST, BEAST, binning, ...)
         shards/<name>/              pretokenized shards made with that tokenizer, and mixture.yaml
 
@@ -49,6 +49,9 @@ class SimDataConfig:
     """Steps between training keyframes (every keyframe is one sample: the policy sees the current frame only)."""
     state_bins: int = 256
     """Bins per state dimension (0: no state input)."""
+    state_tokens: bool = True
+    """One ``<|state NNNN|>`` token per state dimension (False: the bins as digits, ~4 tokens each, pi0-FAST's
+    way; ``docs/closed_loop.md`` has the measurement)."""
     use_images: bool = True
     """Feed the camera frame (False: state only, to measure what vision adds)."""
     vq_epochs: float | None = None
@@ -121,6 +124,7 @@ def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = 
     """Build (or reuse) everything a Meta-World training run needs with action tokenizer ``tokenizer``."""
     from transformers import PreTrainedTokenizerFast
 
+    from omnisat_train.core.state import add_state_tokens, state_token_count
     from omnisat_train.core.vision import VQImageEncoder
     from omnisat_train.data.pretokenize import pretokenize
     from omnisat_train.data.spec_episodes import read_spec_episodes
@@ -154,9 +158,15 @@ def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = 
     if not (text_dir / "tokenizer.json").is_file():
         texts = [*sorted({e.instruction for e in episodes if e.instruction}), " ".join(map(str, range(256)))]
         text = train_instruction_tokenizer(texts, vocab_size=384, codebook_size=codebook or 1)
+        if cfg.state_bins and cfg.state_tokens:
+            add_state_tokens(text, cfg.state_bins)
         with atomic_directory(text_dir) as tmp:
             text.save_pretrained(tmp)
     text = PreTrainedTokenizerFast.from_pretrained(text_dir)
+    want = cfg.state_bins if cfg.state_tokens else 0
+    if state_token_count(text) != want:
+        raise ValueError(f"{text_dir}: holds {state_token_count(text)} state tokens, this run asks for {want}; "
+                         "use another work folder")  # fmt: skip
 
     tok_dir = root / "tokenizers" / tokenizer
     if (tok_dir / "tokenizer_config.json").is_file():

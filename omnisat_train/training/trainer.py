@@ -169,12 +169,15 @@ class Trainer:
     def _build_model(self) -> None:
         """The decoder + the action vocab (before prepare: ZeRO-3 partitions whatever shape prepare sees), the
         sample builder, the loader, optimizer and schedule; then ``accelerator.prepare``."""
+        from omnisat_train.core.state import init_state_embeddings
         from omnisat_train.core.vocab import add_action_tokens
         from omnisat_train.training.flops import FlopsModel, current_device_peak_flops
         from omnisat_train.training.model import build_model, build_optimizer, build_scheduler
 
         cfg, acc, d = self.cfg, self.accelerator, self.data
         model = build_model(cfg.model, d.text_tokenizer)
+        if cfg.model.path is None:  # a random decoder: state-token rows start ordered (a loaded one keeps its own)
+            init_state_embeddings(model, d.text_tokenizer, seed=cfg.train.seed)
         self.vocab = add_action_tokens(model, d.action_tokenizer, d.text_tokenizer)
         missing = {s.embodiment for s in d.mixture.sources} - set(self.vocab.embodiments)
         if missing:

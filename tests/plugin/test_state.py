@@ -1,7 +1,8 @@
-"""Proprioceptive state as text tokens: quantizer, sample layout, prompt, and the shard round trip."""
+"""Proprioceptive state as tokens: quantizer, state tokens vs digits, sample layout, prompt, the shard round trip."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -9,11 +10,17 @@ import pytest
 
 from omnisat_train.core.records import TokenType
 from omnisat_train.core.sequence import SampleBuilder, SampleConfig
-from omnisat_train.core.state import StateQuantizer
+from omnisat_train.core.state import (
+    STATE_TOKEN,
+    StateQuantizer,
+    add_state_tokens,
+    init_state_embeddings,
+    state_token_count,
+    state_token_lookup,
+)
 from omnisat_train.core.vision import ImageLayout
 from omnisat_train.core.vocab import add_action_tokens
 from omnisat_train.data.shard_format import decode_episode, encode_episode
-from omnisat_train.data.tokenization import state_token_ids
 
 from .conftest import CODEBOOK, tiny_emu3
 
@@ -53,8 +60,9 @@ def test_state_sits_between_views_and_packet_and_is_never_a_target(text_tokenize
     builder = SampleBuilder(vocab, layout, SampleConfig(bos_id=text_tokenizer.bos_token_id))
     ep = bridge_episodes[0]
     q = StateQuantizer((-1.0, -1.0), (1.0, 1.0), 256)
-    texts = [q.text(np.array([0.1 * i, -0.2 * i])) for i in range(len(ep.frames))]
-    ids = state_token_ids(text_tokenizer, texts)
+    states = [np.array([0.1 * i, -0.2 * i]) for i in range(len(ep.frames))]
+    texts = [q.text(x) for x in states]
+    ids = q.token_ids(text_tokenizer, states)  # no state tokens in this tokenizer: the digits
     frames = [dataclasses.replace(f, state_ids=np.asarray(s, np.int32)) for f, s in zip(ep.frames, ids)]
     ep_state = dataclasses.replace(ep, frames=frames)
     (plain,) = builder.build(ep)
@@ -77,3 +85,36 @@ def test_state_sits_between_views_and_packet_and_is_never_a_target(text_tokenize
     assert [f.state_ids.tolist() for f in back.frames] == ids
     assert all(f.state_ids is None for f in decode_episode(
         {k: v for k, v in encode_episode(ep, "e0").items() if k != "__key__"}).frames)  # fmt: skip
+
+
+def test_state_tokens_one_id_per_dimension_ordered_rows(text_tokenizer):
+    tok = copy.deepcopy(text_tokenizer)
+    q = StateQuantizer((-1.0, 0.0, 0.0), (1.0, 1.0, 10.0), 16)
+    assert state_token_lookup(tok, 16) is None and state_token_count(tok) == 0
+    n = len(tok)
+    add_state_tokens(tok, 16)
+    add_state_tokens(tok, 16)  # idempotent
+    assert len(tok) == n + 16 and state_token_count(tok) == 16
+    lookup = state_token_lookup(tok, 16)
+    assert lookup.tolist() == list(range(n, n + 16))
+    states = [np.array([-1.0, 0.5, 9.99]), np.array([0.99, 0.0, 5.0])]
+    ids = q.token_ids(tok, states)
+    assert ids == [lookup[q.quantize(s)].tolist() for s in states] and all(len(x) == 3 for x in ids)
+    # The ids are what the tokenizer itself makes of the token strings (serving and shards agree with it).
+    assert tok("".join(STATE_TOKEN.format(b) for b in q.quantize(states[0])), add_special_tokens=False)[
+        "input_ids"] == ids[0]  # fmt: skip
+    with pytest.raises(ValueError, match="16 state tokens, the state quantizer has 8 bins"):
+        StateQuantizer((0.0,), (1.0,), 8).token_ids(tok, [np.zeros(1)])
+    with pytest.raises(ValueError, match="holds 16 state tokens, the state quantizer has 12"):
+        state_token_lookup(tok, 12)
+    # A random decoder's state rows start on a line: each bin between its neighbours, the ends far apart.
+    model = tiny_emu3(len(tok))
+    other = model.get_input_embeddings().weight[:n].clone()
+    assert init_state_embeddings(model, tok, seed=0)
+    w = model.get_input_embeddings().weight.detach()
+    rows = w[lookup]
+    step = rows[1:] - rows[:-1]
+    assert float((step - step[0]).abs().max()) < 1e-5 and float(step[0].norm()) > 0
+    assert float(rows[0].std()) == pytest.approx(float(other.std()), rel=0.3)
+    assert (w[:n] == other).all()  # nothing else moved
+    assert not init_state_embeddings(tiny_emu3(len(text_tokenizer)), text_tokenizer)
