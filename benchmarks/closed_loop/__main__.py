@@ -70,8 +70,15 @@ def _table(cells: list[Any], bc: dict[str, float] | None, tasks: list[str]) -> s
 
 def _diagnose(a: argparse.Namespace, cells: list[Any], work: Path, data_cfg: Any, bc: Any,
               tasks: list[str]) -> dict[str, dict[str, float]]:  # fmt: skip
-    """Open-loop chunk error on unseen expert episodes: each final token policy, the BC baseline, a constant."""
-    from benchmarks.closed_loop.diagnose import constant_mae, open_loop_mae, validation_episodes
+    """Open-loop chunk error on unseen expert episodes (each final token policy, the BC baseline, a constant),
+    and the same on training demonstrations (``... (train)`` rows: a low train / high unseen error is
+    memorization)."""
+    from benchmarks.closed_loop.diagnose import (
+        constant_mae,
+        open_loop_mae,
+        training_episodes,
+        validation_episodes,
+    )
     from omnisat_train.data.spec_episodes import read_spec_episodes
     from omnisat_train.episodes.episode import Episode
     from omnisat_train.policy import Policy
@@ -79,23 +86,28 @@ def _diagnose(a: argparse.Namespace, cells: list[Any], work: Path, data_cfg: Any
     from omnisat_train.sim.pipeline import embodiment_spec
 
     eps = validation_episodes(tasks, a.diagnose_episodes, image_size=data_cfg.image_size, camera=data_cfg.camera)
+    train = [e for e in read_spec_episodes(embodiment_spec(work / "demos", data_cfg)) if isinstance(e, Episode)]
+    seen = training_episodes(train, tasks, a.diagnose_episodes)
     kw = {"embodiment": EMBODIMENT, "view": CAMERA_KEY.format(data_cfg.camera), "horizon": data_cfg.chunk_steps,
           "stride": data_cfg.keyframe_stride_steps, "use_images": data_cfg.use_images}  # fmt: skip
     out = {}
     for c in cells:
         if c.steps:
             ckpt = work / "runs" / f"{c.tokenizer}_seed{c.seed}" / "checkpoints" / f"{c.steps[-1]:06d}"
-            out[f"{c.tokenizer} s{c.seed}"] = open_loop_mae(Policy.from_pretrained(ckpt, device=a.device), eps, **kw)
+            policy = Policy.from_pretrained(ckpt, device=a.device)
+            out[f"{c.tokenizer} s{c.seed}"] = open_loop_mae(policy, eps, **kw)
+            out[f"{c.tokenizer} s{c.seed} (train)"] = open_loop_mae(policy, seen, **kw)
     if bc is not None:
         out["MLP BC"] = open_loop_mae(bc, eps, **kw)
-    train = [e for e in read_spec_episodes(embodiment_spec(work / "demos", data_cfg)) if isinstance(e, Episode)]
+        out["MLP BC (train)"] = open_loop_mae(bc, seen, **kw)
     out["constant (median action)"] = constant_mae(np.concatenate([e.actions for e in train]), eps,
                                                    horizon=kw["horizon"], stride=kw["stride"])  # fmt: skip
     return out
 
 
 def _mae_table(mae: dict[str, dict[str, float]], tasks: list[str]) -> str:
-    rows = ["", "", "Open-loop chunk MAE on unseen expert episodes (action units; lower is better):", "",
+    rows = ["", "", "Open-loop chunk MAE on unseen expert episodes, and on training demonstrations (train); "
+            "action units, lower is better:", "",
             "| policy | " + " | ".join(tasks) + " |", "|" + "---|" * (len(tasks) + 1)]  # fmt: skip
     rows += [f"| {name} | " + " | ".join(f"{m[t]:.3f}" for t in tasks) + " |" for name, m in mae.items()]
     return "\n".join(rows)
@@ -149,7 +161,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for tok in a.tokenizers.split(","):
             artifacts = build_sim_data(work, data_cfg, tokenizer=tok, progress=not a.quick)
             for seed in (int(s) for s in a.seeds.split(",")):
-                done = work / "cells" / f"{tok}_seed{seed}_{a.steps}.json"  # a finished cell is reused
+                # A finished cell is reused (the work folder fixes the data; the name, the budget and the loop).
+                done = work / "cells" / f"{tok}_seed{seed}_{a.steps}_every{a.every}_{a.eval_episodes}ep.json"
                 if done.is_file():
                     cells.append(CellResult(**json.loads(done.read_text())))
                     continue

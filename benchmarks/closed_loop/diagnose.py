@@ -1,8 +1,10 @@
 """Why a policy fails in closed loop: its open-loop error on unseen expert episodes, next to the calibration
-baseline's and a constant predictor's.
+baseline's and a constant predictor's, and on the demonstrations it was trained on.
 
 The closed loop compounds every error; the open-loop error separates "the model has not learned the
 observation -> chunk map" (high here too) from "small errors compound in closed loop" (low here, low success).
+The same error on training episodes separates "has not fit the data" (high on both) from "memorized the
+demonstrations' layouts instead of a function of the observation" (low on train, high on unseen).
 Validation episodes are fresh expert rollouts on seeds no demo used (``VALIDATION_SEED_BASE``).
 """
 
@@ -31,6 +33,21 @@ def validation_episodes(tasks: list[str], per_task: int, *, image_size: int = 64
                 if ok:
                     out.append({"task": task, "instruction": ep.instruction, "images": ep.images, "state": ep.state,
                                 "actions": ep.actions})  # fmt: skip
+    return out
+
+
+def training_episodes(episodes: list[Any], tasks: list[str], per_task: int) -> list[dict[str, Any]]:
+    """The first ``per_task`` demonstrations of each task (read back from the dataset), in the same form."""
+    from omnisat_train.sim.metaworld import INSTRUCTIONS
+
+    task_of = {INSTRUCTIONS.get(t, t): t for t in tasks}
+    out: list[dict[str, Any]] = []
+    for ep in episodes:
+        task = task_of.get(ep.instruction or "")
+        if task is not None and sum(e["task"] == task for e in out) < per_task:
+            images = ep.frames[:, 0] if ep.frames is not None else None
+            out.append({"task": task, "instruction": ep.instruction, "images": images, "state": ep.state,
+                        "actions": ep.actions})  # fmt: skip
     return out
 
 

@@ -30,6 +30,8 @@ def add_parser(sub: Any) -> None:
     b.add_argument("--tokenizer", default="omnisat", help="omnisat | omnisat_paper | fast | beast | binning")
     b.add_argument("--no-images", action="store_true", help="state-only observations")
     b.add_argument("--state-bins", type=int, default=256, help="bins per state dimension (0: no state input)")
+    b.add_argument("--state-digits", action="store_true",
+                   help="write the state as digits (pi0-FAST's way) instead of one <|state NNNN|> token per dimension")
     b.set_defaults(func=build)
     for q in (d, b):
         q.add_argument("--tasks", default="reach-v3,push-v3,pick-place-v3", help="Meta-World tasks, comma-separated")
@@ -59,7 +61,8 @@ def build(args: argparse.Namespace) -> int:
     from omnisat_train.sim.pipeline import SimDataConfig, build_sim_data
 
     cfg = SimDataConfig(tasks=tuple(args.tasks.split(",")), episodes_per_task=args.episodes,
-                        action_noise=args.action_noise, use_images=not args.no_images, state_bins=args.state_bins)
+                        action_noise=args.action_noise, use_images=not args.no_images, state_bins=args.state_bins,
+                        state_tokens=not args.state_digits)
     a = build_sim_data(args.out, cfg, tokenizer=args.tokenizer)
     print(f"wrote {a.shard_dir} ({a.info['episodes']} episodes, {a.info['steps']} steps)")
     cmd = ["accelerate", "launch", "recipes/emu3_finetune.py", "--config", "metaworld_cpu",

@@ -29,7 +29,8 @@ def test_quick_benchmark_writes_results_and_logs_success(tmp_path):
         assert task["episodes"] == 2 and 0.0 <= task["success_rate"] <= 1.0 and task["tokens_per_chunk"] > 0
     assert result["bc"] is not None and set(result["bc"]) == {"reach-v3"}
     mae = result["open_loop_mae"]
-    assert set(mae) == {"omnisat s0", "fast s0", "MLP BC", "constant (median action)"}
+    assert set(mae) == {"omnisat s0", "fast s0", "MLP BC", "constant (median action)", "omnisat s0 (train)",
+                        "fast s0 (train)", "MLP BC (train)"}  # fmt: skip
     assert all(0.0 <= m["reach-v3"] < 2.0 for m in mae.values())
     # The hook logged the closed-loop metrics and the video into the run's metrics (the dashboard path).
     metrics = [json.loads(line) for line in (tmp_path / "w" / "runs" / "omnisat_seed0" / "metrics.jsonl").open()]
