@@ -33,7 +33,7 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--tokenizers", default="omnisat,omnisat_paper,fast,beast,binning")
     p.add_argument("--seeds", default="0", help="training seeds, comma-separated")
     p.add_argument("--tasks", default="reach-v3,push-v3,pick-place-v3")
-    p.add_argument("--demos", type=int, default=100, help="expert episodes per task")
+    p.add_argument("--demos", type=int, default=SimDataConfig.episodes_per_task, help="expert episodes per task")
     p.add_argument("--steps", type=int, default=1500, help="optimizer steps per run")
     p.add_argument("--every", type=int, default=500, help="checkpoint (and closed-loop eval) every N steps")
     p.add_argument("--eval-episodes", type=int, default=50)

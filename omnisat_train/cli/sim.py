@@ -35,7 +35,7 @@ def add_parser(sub: Any) -> None:
     b.set_defaults(func=build)
     for q in (d, b):
         q.add_argument("--tasks", default="reach-v3,push-v3,pick-place-v3", help="Meta-World tasks, comma-separated")
-        q.add_argument("--episodes", type=int, default=100, help="successful expert episodes per task")
+        q.add_argument("--episodes", type=int, default=200, help="successful expert episodes per task")
         q.add_argument("--action-noise", type=float, default=0.0, help="DART noise on the executed expert action")
 
 

@@ -11,8 +11,8 @@ and are context only (never a loss target). Two ways to write a bin, chosen by t
 - **Digits** (any other tokenizer): ``"12 200 7 ..."`` through the model's own text tokenizer, as pi0-FAST does;
   no new rows, but ~3–4 ids per dimension, and a small model must learn place value before it can use them.
 
-Measured in Meta-World (``docs/closed_loop.md``): state tokens train the same small policy to a lower open-loop
-error at a fraction of the prompt length, so :mod:`omnisat_train.sim` uses them.
+Measured in Meta-World (``docs/closed_loop.md``, 1.5 M-parameter policy, 800 steps): state tokens reach a
+training loss of 0.81 where digits reach 2.57, with a quarter of the prompt, so :mod:`omnisat_train.sim` uses them.
 """
 
 from __future__ import annotations
@@ -154,7 +154,7 @@ def init_state_embeddings(model: Any, text_tokenizer: Any, *, seed: int = 0) -> 
 
     Bin ``k`` starts at ``(1 - u)·a + u·b`` (``u = k / (bins - 1)``; ``a``, ``b`` random, at the scale of the
     existing rows): neighbouring bins start as neighbours, so a value the training data holds rarely is read
-    like its neighbours from the first step. Returns False when the tokenizer has no state tokens. Call it on
+    like its neighbours from the first step (training then moves each row freely). Returns False when the tokenizer has no state tokens. Call it on
     the unwrapped model before ``accelerator.prepare`` (under ZeRO-3 the rows are gathered)."""
     import torch
 

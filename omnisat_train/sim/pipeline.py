@@ -37,8 +37,9 @@ class SimDataConfig:
 
     tasks: tuple[str, ...] = ("reach-v3", "push-v3", "pick-place-v3")
     """Meta-World tasks to demonstrate."""
-    episodes_per_task: int = 100
-    """Successful expert episodes per task."""
+    episodes_per_task: int = 200
+    """Successful expert episodes per task (60 measured too few: a small policy memorizes the layouts,
+    `docs/closed_loop.md`)."""
     image_size: int = 64
     camera: str = "corner"
     action_noise: float = 0.0
