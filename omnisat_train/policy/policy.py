@@ -225,7 +225,7 @@ class Policy:
         return [PolicyOutput(a.astype(np.float32), v, n, latency, r) for a, v, n, r in rows]
 
     def _state_ids(self, checked: Sequence[Observation]) -> list[list[int] | None]:
-        """Per observation, its state's text ids (the same quantizer and text call as pretokenization)."""
+        """Per observation, its state's ids (the same quantizer and `token_ids` call as pretokenization)."""
         out: list[list[int] | None] = [None] * len(checked)
         for i, o in enumerate(checked):
             if o.state is not None:
