@@ -56,8 +56,8 @@ def rvq_encode_np(x: np.ndarray, codebooks: np.ndarray, tol: float | None = None
     ``tol``: a residual whose RMS is <= tol gets code 0 (the zero codeword, see ``ResidualVQ.residual_tol``); such a
     row keeps its residual, so it is done: later levels skip its search (most rows, at the default tolerance).
 
-    A row's codes do not depend on the other rows: each distance is one dot product over d, computed the same way
-    for every row whatever the block (a test encodes chunks alone and in batches).
+    A row's codes do not depend on the other rows: each distance is one dot product over d, computed by the same
+    loop for every row whatever the block (a test encodes chunks alone and in batches).
     """
     num_levels, k, dim = codebooks.shape
     # Distances up to the constant ||r||²: [r, 1] @ [-2·Cᵀ; ||c||²], the bias folded into the GEMM (a separate add
@@ -81,7 +81,10 @@ def rvq_encode_np(x: np.ndarray, codebooks: np.ndarray, tol: float | None = None
                 break  # every row is within tol: the remaining codes stay 0
         idx = np.empty(len(active), dtype=np.int64)
         for i in range(0, len(active), rows):
-            d = np.matmul(ra[i : i + rows], table[lvl], out=dist[: min(rows, len(active) - i)])
+            # einsum's own loop, not BLAS: OpenBLAS picks other kernels (other summation orders) for other row
+            # counts on some CPUs (AMD EPYC: 6 of 75 chunks got other codes alone than in their batch).
+            d = np.einsum("ij,jk->ik", ra[i : i + rows], table[lvl], out=dist[: min(rows, len(active) - i)],
+                          optimize=False)  # fmt: skip
             d.argmin(1, out=idx[i : i + rows])
         out[active, lvl] = idx
         if lvl + 1 < num_levels:

@@ -85,7 +85,9 @@ def test_training_path_is_the_encode_decode_path(name, frames):
         grids = np.stack(encoder.encode(frames[:4]))
         np.testing.assert_array_equal(idx.view(b, h, w).numpy(), grids)
         quant = model.quantize.embedding.weight[idx].view(b, t, h, w, d).permute(0, 1, 4, 2, 3)
-        torch.testing.assert_close(_decode(model, quant)[:, 0], model.decode(torch.from_numpy(grids).long()))
+        # The same codes through two call paths: equal up to float summation order (it differs by CPU / BLAS kernel).
+        torch.testing.assert_close(_decode(model, quant)[:, 0], model.decode(torch.from_numpy(grids).long()),
+                                   rtol=1e-4, atol=1e-4)  # fmt: skip
 
 
 def test_saved_folder_loads_through_load_tokenizers(fitted, frames, smoke):

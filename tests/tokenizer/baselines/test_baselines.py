@@ -155,7 +155,8 @@ def test_strict_and_relaxed_decode_of_corrupted_ids(fitted, panda, kind):
     res = tok.decode(corrupt, 30, strict=False)
     assert isinstance(res, DecodeResult) and res.valid.tolist() == [True, False, False, False, False]
     assert res.repairs[0] == "" and all(res.repairs[1:]) and res.invalid_fraction == pytest.approx(0.8)
-    np.testing.assert_array_equal(res.actions[0], tok.decode(ids[:1], 30)[0])
+    # The valid row decodes as it does alone (up to float summation order, which the batch size can change).
+    np.testing.assert_allclose(res.actions[0], tok.decode(ids[:1], 30)[0], rtol=0, atol=1e-6)
     # Repairs stay near the data: the range checks leave no garbage (the reference FAST can return |a| = 239).
     assert np.isfinite(res.actions).all()
     assert np.abs(np.asarray(tok.stats.normalize(res.actions))).max() < 10
