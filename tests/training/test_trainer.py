@@ -100,8 +100,9 @@ def test_sigterm_then_resume_continues_exactly(smoke_dir, tmp_path, straight):
 
 
 #: The shrunk smoke run's loss trace, measured before the trainer redesign (the old loop.py) and pinned: the
-#: restructured trainer must train exactly the same batches to exactly the same losses.
-PINNED_TRACE = [10.168268203735352, 9.996907234191895, 9.744646549224854, 9.56264877319336]
+#: restructured trainer must train exactly the same batches to exactly the same losses. Re-pinned 2026-12-22 when
+#: the RVQ codeword search left BLAS (its fitted codes moved on near-ties; see omnisat_train/tokenizer/rvq.py).
+PINNED_TRACE = [10.166805744171143, 10.001461029052734, 9.730685234069824, 9.558356761932373]
 
 
 def test_the_smoke_trace_is_pinned(straight):
