@@ -227,9 +227,14 @@ class Policy:
     def _state_ids(self, checked: Sequence[Observation]) -> list[list[int] | None]:
         """Per observation, its state's ids (the same quantizer and `token_ids` call as pretokenization)."""
         out: list[list[int] | None] = [None] * len(checked)
+        by_embodiment: dict[str, list[int]] = {}
         for i, o in enumerate(checked):
             if o.state is not None:
-                out[i] = self.state_quantizers[o.embodiment].token_ids(self.text_tokenizer, [o.state])[0]
+                by_embodiment.setdefault(o.embodiment, []).append(i)
+        for emb, idx in by_embodiment.items():  # one call per embodiment: the token lookup is built once per batch
+            ids = self.state_quantizers[emb].token_ids(self.text_tokenizer, [checked[i].state for i in idx])
+            for i, row in zip(idx, ids, strict=True):
+                out[i] = row
         return out
 
     def _encode_frames(self, checked: Sequence[Observation]) -> list[list[np.ndarray]]:
