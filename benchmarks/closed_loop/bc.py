@@ -1,7 +1,9 @@
 """The calibration baseline: an MLP behaviour-cloning policy on the same observations and chunks.
 
-Input: the state (normalized by the train split's mean / std) and the camera frame average-pooled to 16x16 RGB;
-output: the whole ``T x 4`` chunk, trained with MSE. It runs through the same closed loop (``infer_batch``) as
+Input: the state (normalized by the train split's mean / std), the instruction as a one-hot over the training
+instructions (the token policies read it too; without it one network averages the tasks, whose states look
+alike: measured 0.34 / 0.88 / 0.00 on reach / push / pick-place), and the camera frame average-pooled to 16x16
+RGB; output: the whole ``T x 4`` chunk, trained with MSE. It runs through the same closed loop (``infer_batch``) as
 the token policies, so the comparison is the policy class, not the harness.
 """
 
@@ -36,14 +38,15 @@ class BCPolicy:
         torch.manual_seed(seed)
         self.horizon, self.view, self.use_images = horizon, view, use_images
         self.embodiments = {embodiment: _IO((view,) if use_images else (), episodes[0].state.shape[1])}
+        self.instructions = sorted({ep.instruction or "" for ep in episodes})
         xs, ys = [], []
         for ep in episodes:
             for t in range(0, len(ep) - horizon + 1, stride):
-                xs.append((ep.state[t], ep.frames[t, 0] if use_images else None))
+                xs.append((ep.state[t], ep.frames[t, 0] if use_images else None, ep.instruction or ""))
                 ys.append(ep.actions[t : t + horizon].reshape(-1))
         state = np.stack([x[0] for x in xs])
         self.mu, self.sd = state.mean(0), state.std(0) + 1e-6
-        feats = self._features(state, np.stack([x[1] for x in xs]) if use_images else None)
+        feats = self._features(state, np.stack([x[1] for x in xs]) if use_images else None, [x[2] for x in xs])
         y = torch.as_tensor(np.stack(ys))
         x = torch.as_tensor(feats)
         self.net = nn.Sequential(nn.Linear(x.shape[1], hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
@@ -62,9 +65,13 @@ class BCPolicy:
         self.final_loss = loss.item()
         self.net.eval()
 
-    def _features(self, state: np.ndarray, images: np.ndarray | None) -> np.ndarray:
+    def _features(self, state: np.ndarray, images: np.ndarray | None, instructions: list[str]) -> np.ndarray:
+        unknown = sorted(set(instructions) - set(self.instructions))
+        if unknown:
+            raise ValueError(f"instructions {unknown} were not in the training data ({self.instructions})")
+        task = np.eye(len(self.instructions))[[self.instructions.index(i) for i in instructions]]
         s = (state - self.mu) / self.sd
-        parts = [s] if images is None else [s, _pool(images)]
+        parts = [s, task] if images is None else [s, task, _pool(images)]
         return np.concatenate(parts, axis=1).astype(np.float32)
 
     @torch.no_grad()
@@ -72,7 +79,7 @@ class BCPolicy:
         t0 = time.perf_counter()
         state = np.stack([o["state"] for o in observations])
         images = np.stack([o["images"][self.view] for o in observations]) if self.use_images else None
-        out = self.net(torch.as_tensor(self._features(state, images))).numpy().reshape(len(observations),
+        out = self.net(torch.as_tensor(self._features(state, images, [o["instruction"] for o in observations]))).numpy().reshape(len(observations),
                                                                                       self.horizon, -1)  # fmt: skip
         dt = (time.perf_counter() - t0) / len(observations)
         # A chunk is not a token packet: always valid, 0 tokens; latency is the per-observation share of the call.

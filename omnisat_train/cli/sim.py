@@ -37,6 +37,8 @@ def add_parser(sub: Any) -> None:
         q.add_argument("--tasks", default="reach-v3,push-v3,pick-place-v3", help="Meta-World tasks, comma-separated")
         q.add_argument("--episodes", type=int, default=200, help="successful expert episodes per task")
         q.add_argument("--action-noise", type=float, default=0.0, help="DART noise on the executed expert action")
+        q.add_argument("--tail-steps", type=int, default=16,
+                       help="expert steps recorded after each success (at least the 16-step training chunk)")
 
 
 def _need_sim() -> None:
@@ -48,7 +50,8 @@ def demos(args: argparse.Namespace) -> int:
     _need_sim()
     from omnisat_train.sim.demos import record_demos
 
-    report = record_demos(args.tasks.split(","), args.episodes, args.out, action_noise=args.action_noise)
+    report = record_demos(args.tasks.split(","), args.episodes, args.out, action_noise=args.action_noise,
+                          tail_steps=args.tail_steps)  # fmt: skip
     for task, r in report.tasks.items():
         print(f"  {task}: {r['kept']} episodes ({r['dropped']} failed expert runs dropped), {r['mean_steps']:.0f} steps")
     print(f"wrote {args.out} (LeRobot v3.0, {report.seconds:.0f} s)")
@@ -62,7 +65,7 @@ def build(args: argparse.Namespace) -> int:
 
     cfg = SimDataConfig(tasks=tuple(args.tasks.split(",")), episodes_per_task=args.episodes,
                         action_noise=args.action_noise, use_images=not args.no_images, state_bins=args.state_bins,
-                        state_tokens=not args.state_digits)
+                        state_tokens=not args.state_digits, tail_steps=args.tail_steps)
     a = build_sim_data(args.out, cfg, tokenizer=args.tokenizer)
     print(f"wrote {a.shard_dir} ({a.info['episodes']} episodes, {a.info['steps']} steps)")
     cmd = ["accelerate", "launch", "recipes/emu3_finetune.py", "--config", "metaworld_cpu",

@@ -7,6 +7,12 @@ the LeRobot task string. Only successful episodes are kept (the report says how 
 ``action_noise`` (DART, Laskey et al. 2017) perturbs the *executed* action with Gaussian noise while the *recorded*
 action stays the expert's clean one, so the demonstrations show how to recover from small drifts a learned policy
 will make; 0 records the expert's own trajectory.
+
+``tail_steps``: the expert keeps acting for that many steps after the task first succeeds, and those steps are
+recorded too. A training sample needs the whole action chunk after its keyframe, so without a tail no sample
+starts in the last chunk before success: the final approach is never trained, and a policy stalls just short of
+the goal (measured: an MLP on reach stops at 0.050-0.051 m from the goal where success needs 0.05; 0.64 success
+without a tail, 1.00 with a 16-step one, `docs/closed_loop.md`). Set it to at least the chunk length.
 """
 
 from __future__ import annotations
@@ -50,33 +56,44 @@ class DemoReport:
     seconds: float = 0.0
 
 
-def rollout_expert(task: MetaWorldTask, seed: int, *, action_noise: float = 0.0) -> tuple[DemoEpisode, bool]:
-    """One expert episode on layout ``seed``; ``(episode, success)``."""
+def rollout_expert(task: MetaWorldTask, seed: int, *, action_noise: float = 0.0,
+                   tail_steps: int = 0) -> tuple[DemoEpisode, bool]:  # fmt: skip
+    """One expert episode on layout ``seed``, until the first success plus ``tail_steps`` more steps (or until
+    ``max_steps`` without success); ``(episode, success)``."""
+    if tail_steps < 0:
+        raise ValueError(f"tail_steps must be >= 0, got {tail_steps}")
     rng = np.random.default_rng(seed)
     obs = task.reset(seed)
     images, states, actions = [], [], []
-    done = ok = False
-    while not done:
+    ok, after = False, 0
+    while True:
         a = task.expert_action()
         images.append(obs.image)
         states.append(obs.state)
         actions.append(np.clip(a, -1.0, 1.0))
         executed = a + rng.normal(0.0, action_noise, size=ACTION_DIM) if action_noise else a
-        obs, ok, done = task.step(np.clip(executed, -1.0, 1.0))
+        obs, success, done = task.step(np.clip(executed, -1.0, 1.0))
+        ok = ok or success
+        if ok:  # past the first success `done` is always true: the tail counts its own steps
+            if after == tail_steps:
+                break
+            after += 1
+        elif done:
+            break
     ep = DemoEpisode(task.task, task.instruction, seed, np.stack(images), np.stack(states).astype(np.float32),
                      np.stack(actions).astype(np.float32))  # fmt: skip
     return ep, ok
 
 
 def _record_task(writer: Any, name: str, episodes: int, bar: Any, *, view: str, seed_base: int, image_size: int,
-                 camera: str, max_steps: int, action_noise: float) -> dict[str, Any]:  # fmt: skip
+                 camera: str, max_steps: int, action_noise: float, tail_steps: int) -> dict[str, Any]:  # fmt: skip
     kept, dropped, steps, t0 = 0, 0, [], time.perf_counter()
     with MetaWorldTask(name, image_size=image_size, camera=camera, max_steps=max_steps) as task:
         seed = seed_base
         while kept < episodes:
             if dropped > episodes:
                 raise RuntimeError(f"{name}: the expert failed {dropped} of {kept + dropped} episodes")
-            ep, ok = rollout_expert(task, seed, action_noise=action_noise)
+            ep, ok = rollout_expert(task, seed, action_noise=action_noise, tail_steps=tail_steps)
             seed += 1
             if not ok:
                 dropped += 1
@@ -99,10 +116,12 @@ def record_demos(
     camera: str = "corner",
     max_steps: int = 200,
     action_noise: float = 0.0,
+    tail_steps: int = 16,
     progress: bool = True,
 ) -> DemoReport:
     """Record ``episodes_per_task`` successful expert episodes of each task into a LeRobot dataset at
-    ``out_dir`` (written atomically: the folder appears complete or not at all)."""
+    ``out_dir`` (written atomically: the folder appears complete or not at all), each with ``tail_steps`` steps
+    after its first success (keep it at least the training chunk length: see the module docstring)."""
     from omnisat_train.episodes.lerobot_write import LeRobotWriter
 
     if episodes_per_task < 1:
@@ -122,9 +141,10 @@ def record_demos(
         for name in tasks:
             report.tasks[name] = _record_task(writer, name, episodes_per_task, bar, view=view, seed_base=seed_base,
                                               image_size=image_size, camera=camera, max_steps=max_steps,
-                                              action_noise=action_noise)  # fmt: skip
+                                              action_noise=action_noise, tail_steps=tail_steps)  # fmt: skip
     bar.close()
     report.seconds = round(time.perf_counter() - t0, 2)
-    atomic_write_json(Path(out_dir) / "meta" / "omnisat_demos.json", {**asdict(report), "action_noise": action_noise,
-                      "seed_base": seed_base, "camera": camera, "image_size": image_size})  # fmt: skip
+    atomic_write_json(Path(out_dir) / "meta" / "omnisat_demos.json", {
+        **asdict(report), "action_noise": action_noise, "tail_steps": tail_steps, "seed_base": seed_base,
+        "camera": camera, "image_size": image_size})  # fmt: skip
     return report

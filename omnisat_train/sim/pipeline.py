@@ -46,6 +46,9 @@ class SimDataConfig:
     """DART noise on the executed expert actions (the recorded ones stay clean)."""
     chunk_steps: int = 16
     """Action chunk T in steps (0.2 s at 80 Hz)."""
+    tail_steps: int | None = None
+    """Expert steps recorded after each demonstration's first success (None: ``chunk_steps``), so that samples
+    start all the way to the success and the final approach is trained (``omnisat_train.sim.demos``)."""
     keyframe_stride_steps: int = 4
     """Steps between training keyframes (every keyframe is one sample: the policy sees the current frame only)."""
     state_bins: int = 256
@@ -106,6 +109,11 @@ def fit_tokenizer(name: str, episodes: list[np.ndarray], chunk_steps: int, out: 
     return tok
 
 
+def demo_tail_steps(cfg: SimDataConfig) -> int:
+    """The demonstrations' steps after success: ``cfg.tail_steps``, or the chunk length when unset."""
+    return cfg.chunk_steps if cfg.tail_steps is None else cfg.tail_steps
+
+
 def _check_demos(demos: Path, cfg: SimDataConfig) -> None:
     """A reused work folder must hold the demonstrations ``cfg`` asks for (they are cached, never re-recorded)."""
     path = demos / "meta" / "omnisat_demos.json"
@@ -113,9 +121,10 @@ def _check_demos(demos: Path, cfg: SimDataConfig) -> None:
         return
     rec = json.loads(path.read_text())
     want = {"tasks": sorted(cfg.tasks), "episodes": cfg.episodes_per_task, "action_noise": cfg.action_noise,
-            "image_size": cfg.image_size, "camera": cfg.camera}  # fmt: skip
+            "tail_steps": demo_tail_steps(cfg), "image_size": cfg.image_size, "camera": cfg.camera}  # fmt: skip
     got = {"tasks": sorted(rec["tasks"]), "episodes": min(t["kept"] for t in rec["tasks"].values()),
-           "action_noise": rec["action_noise"], "image_size": rec["image_size"], "camera": rec["camera"]}  # fmt: skip
+           "action_noise": rec["action_noise"], "tail_steps": rec.get("tail_steps", 0),  # older folders: none
+           "image_size": rec["image_size"], "camera": rec["camera"]}  # fmt: skip
     if got != want:
         raise ValueError(f"{demos}: recorded with {got}, this run asks for {want}; use another work folder")
 
@@ -139,7 +148,7 @@ def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = 
     demos = root / "demos"
     if not (demos / "meta" / "info.json").is_file():
         record_demos(cfg.tasks, cfg.episodes_per_task, demos, image_size=cfg.image_size, camera=cfg.camera,
-                     action_noise=cfg.action_noise, progress=progress)  # fmt: skip
+                     action_noise=cfg.action_noise, tail_steps=demo_tail_steps(cfg), progress=progress)  # fmt: skip
     _check_demos(demos, cfg)
     spec = embodiment_spec(demos, cfg)
     episodes = [e for e in read_spec_episodes(spec) if isinstance(e, Episode)]

@@ -43,6 +43,23 @@ def test_expert_solves_reach():
             assert ok and env.steps < 100
 
 
+def test_demos_record_a_tail_after_success():
+    from omnisat_train.sim.demos import rollout_expert
+
+    with MetaWorldTask("reach-v3", image_size=16, max_steps=150) as env:
+        plain, ok = rollout_expert(env, 0)
+        assert ok
+        tailed, ok = rollout_expert(env, 0, tail_steps=16)
+        assert ok and len(tailed.actions) == len(plain.actions) + 16 == len(tailed.state) == len(tailed.images)
+        # The same episode up to the first success, then the expert's final approach on toward the goal.
+        n = len(plain.actions)
+        np.testing.assert_array_equal(tailed.actions[:n], plain.actions)
+        goal_dist = np.linalg.norm(tailed.state[n:, 7:10] - tailed.state[n:, :3], axis=1)
+        assert (np.diff(goal_dist) < 0).all() and goal_dist[-1] < 0.04
+        with pytest.raises(ValueError, match="tail_steps"):
+            rollout_expert(env, 0, tail_steps=-1)
+
+
 @dataclass
 class _IO:
     camera_views: tuple[str, ...] = ("observation.images.corner",)
