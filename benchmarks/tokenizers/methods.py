@@ -108,12 +108,14 @@ KLT_STEPS = (0.02, 0.035, 0.06, 0.1, 0.17, 0.3)
 KLT_NUM_CTRL = (12, 20, 30)
 
 
-def klt_cfg(n: int | str, step: float, T: int, steps: int, symbols: int = 1024, vocab: int = 2048) -> Any:
-    """B-spline control points -> KLT -> scalar quantization at ``step`` (position, rotation and any other
-    continuous group), the default's gripper (one degree-0 segment per step, one 64-code level) unchanged."""
+def klt_cfg(n: int | str, step: float, T: int, steps: int, symbols: int = 1024, vocab: int = 2048,
+            space: str = "control") -> Any:  # fmt: skip
+    """B-spline control points -> KLT (orthonormal in ``space``: control points or the decoded trajectory) ->
+    scalar quantization at ``step`` (position, rotation and any other continuous group), the default's gripper (one
+    degree-0 segment per step, one 64-code level) unchanged."""
     from omnisat_train.tokenizer.config import GroupConfig, OmniSATConfig
 
-    klt = GroupConfig(symbols, 3, num_ctrl=n, scalar_step=step)
+    klt = GroupConfig(symbols, 3, num_ctrl=n, scalar_step=step, klt_space=space)
     groups = {"position": klt, "rotation": klt, "gripper": GroupConfig(64, 0, num_ctrl=T, num_levels=1)}
     return OmniSATConfig(groups=groups, default_group=klt, bpe_vocab_size=vocab,
                          **_omnisat_fit_settings(steps))  # fmt: skip

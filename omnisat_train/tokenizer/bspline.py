@@ -134,6 +134,13 @@ class BSpline:
             return basis_matrix(n, n, self.degree)[grid_index(n, steps)]
         return basis_matrix(steps, self.num_ctrl, self.degree)
 
+    def gram(self, steps: int) -> np.ndarray:
+        """``[N, N]`` ``B^T B`` of the basis at ``steps`` steps, plus the fit's ridge on the diagonal (positive
+        definite even where ``steps < N``): the squared norm a control-point change ``e`` gives the decoded
+        trajectory is ``e^T B^T B e`` (the ``klt`` quantizer's trajectory metric)."""
+        b = self._basis(int(steps))
+        return b.T @ b + max(self.ridge, 1e-9) * np.eye(self.num_ctrl)
+
     def fit(self, y: torch.Tensor) -> torch.Tensor:
         """``[B, T, D]`` trajectories -> ``[B, D, N]`` control points."""
         if y.ndim != 3 or y.shape[1] < 2:

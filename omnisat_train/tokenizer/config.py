@@ -27,6 +27,13 @@ class GroupConfig:
     a multiple of this step (normalized units), its symbol ``round(c / step) + codebook_size // 2`` clipped to
     ``[0, codebook_size)``; the BPE then entropy-codes the symbols (small components round to the zero symbol and
     merge into runs). The rate knob: a smaller step costs more tokens for a lower error (``quantize.py``)."""
+    klt_space: Literal["control", "trajectory"] = "control"
+    """Where the ``klt`` quantizer's components are orthonormal. ``"control"``: in control-point space (the first
+    KLT version). ``"trajectory"``: in the space of the decoded trajectory at ``chunk_len`` steps (the metric
+    ``B^T B`` of the spline basis ``B``), so that rounding any component by one step moves the decoded chunk by
+    the same amount, as FAST's orthonormal DCT does. A spline's control points swing wider than the curve in their
+    high-frequency components, which the control-space KLT paid full rate for although the decode smooths them
+    out: the trajectory space spends 4-13% fewer ideal tokens at the same error (docs/tokenizer.md)."""
 
 
 #: Default epoch budget of a fit (see :attr:`OmniSATConfig.epochs`).
@@ -35,7 +42,7 @@ DEFAULT_EPOCHS = 2.0
 #: Fields added after format 1, with the value that reproduces the behaviour before they existed: left out of
 #: :meth:`OmniSATConfig.to_dict` (and the content hash) while they hold it, filled in when a saved file lacks them.
 LEGACY_FIELDS: dict[str, Any] = {}
-GROUP_LEGACY_FIELDS: dict[str, Any] = {"scalar_step": None}
+GROUP_LEGACY_FIELDS: dict[str, Any] = {"scalar_step": None, "klt_space": "control"}
 
 
 def _paper_groups() -> dict[str, GroupConfig]:
@@ -51,7 +58,9 @@ def _paper_groups() -> dict[str, GroupConfig]:
 #: Chosen on robosuite and PUMA (held-out episodes; MyoDM wrist only reported): N12 leaves PUMA's real-robot motion
 #: a fit floor of 3.6e-2 (N20: 1.4e-2); step 0.1 lands near the error of FAST at scale 10 (robosuite 1.9e-2, PUMA
 #: 2.3e-2); 512 symbols leave the 2048 vocabulary ~5% fewer tokens than 1024 at equal error (docs/tokenizer.md).
-DEFAULT_CONTINUOUS = GroupConfig(codebook_size=512, degree=3, num_ctrl=20, scalar_step=0.1)
+DEFAULT_CONTINUOUS = GroupConfig(
+    codebook_size=512, degree=3, num_ctrl=20, scalar_step=0.1, klt_space="trajectory"
+)
 
 
 def _default_groups() -> dict[str, GroupConfig]:
@@ -184,6 +193,8 @@ class OmniSATConfig:
                 raise ValueError(f"group {name!r}: num_levels must be >= 1, got {g.num_levels}")
             if g.scalar_step is not None and not g.scalar_step > 0:
                 raise ValueError(f"group {name!r}: scalar_step must be > 0 or None, got {g.scalar_step}")
+            if g.klt_space not in ("control", "trajectory"):
+                raise ValueError(f"group {name!r}: klt_space must be 'control' or 'trajectory', got {g.klt_space!r}")
         if self.steps is None and self.epochs is None:
             raise ValueError("set steps or epochs (the fit budget)")
         if self.steps is not None and self.steps < 0:

@@ -11,6 +11,12 @@ components by descending variance); ``encode`` rotates, divides by ``step`` and 
 ``round(c_k / step) + K // 2`` clipped to ``[0, K)``, one code per component, component 0 (the largest) first.
 ``decode`` inverts it; a missing code (-1) contributes nothing (its component decodes to the mean).
 
+With a ``metric`` ``M`` (``B^T B`` of the spline basis at the fit's chunk length) the components are orthonormal
+in the decoded trajectory's space instead: the KLT of ``M^(1/2) (c - mean)``, so the analysis matrix is
+``M^(1/2) V`` and the synthesis ``V^T M^(-1/2)``. One step on any component then moves the decoded chunk by one
+step in norm, as one step of an orthonormal DCT coefficient does in FAST; in control-point space the spline's
+high-frequency components (which the decode attenuates) took full-rate steps.
+
 The arithmetic is float64 numpy on the CPU: a row's codes do not depend on the other rows of the batch (rounding at
 a float32 tie could otherwise flip with the BLAS blocking), and the ``[M, N] x [N, N]`` products are tiny.
 """
@@ -27,7 +33,7 @@ from .rvq import ResidualVQ
 class ScalarKLT(nn.Module):
     """KLT + uniform scalar quantization of ``dim``-dimensional items into ``dim`` codes of ``num_symbols`` each."""
 
-    def __init__(self, dim: int, num_symbols: int, step: float) -> None:
+    def __init__(self, dim: int, num_symbols: int, step: float, metric: np.ndarray | None = None) -> None:
         super().__init__()
         if not step > 0:
             raise ValueError(f"ScalarKLT: step must be > 0, got {step}")
@@ -39,6 +45,14 @@ class ScalarKLT(nn.Module):
         self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
         self.register_buffer("basis", torch.eye(dim, dtype=torch.float64))
         self.register_buffer("initialized", torch.tensor(False))
+        self.metric: np.ndarray | None = None
+        if metric is not None:
+            m = np.asarray(metric, dtype=np.float64)
+            if m.shape != (dim, dim) or not np.allclose(m, m.T) or np.linalg.eigvalsh(m).min() <= 0:
+                raise ValueError(f"ScalarKLT: metric must be a symmetric positive definite [{dim}, {dim}] matrix")
+            self.metric = m
+            # Decode reads this (coefficients -> items); without a metric it is the basis transposed.
+            self.register_buffer("synthesis", torch.eye(dim, dtype=torch.float64))
 
     # -- fitting --------------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -49,13 +63,19 @@ class ScalarKLT(nn.Module):
             raise ValueError(f"ScalarKLT.fit: {len(x)} items; at least 2 are needed")
         xs = x.detach().cpu().double().numpy()
         mean = xs.mean(0)
-        cov = np.cov((xs - mean).T).reshape(self.dim, self.dim)
+        root = inv_root = np.eye(self.dim)
+        if self.metric is not None:
+            w, u = np.linalg.eigh(self.metric)
+            root, inv_root = (u * np.sqrt(w)) @ u.T, (u / np.sqrt(w)) @ u.T
+        cov = np.cov(((xs - mean) @ root).T).reshape(self.dim, self.dim)
         w, v = np.linalg.eigh(cov)
         v = v[:, np.argsort(-w, kind="stable")]
         # Deterministic signs: the largest-magnitude entry of every component is positive.
         v = v * np.where(v[np.abs(v).argmax(0), np.arange(self.dim)] < 0, -1.0, 1.0)[None]
         self.mean.copy_(torch.from_numpy(mean))
-        self.basis.copy_(torch.from_numpy(np.ascontiguousarray(v)))
+        self.basis.copy_(torch.from_numpy(np.ascontiguousarray(root @ v)))
+        if self.metric is not None:
+            self.synthesis.copy_(torch.from_numpy(np.ascontiguousarray(v.T @ inv_root)))
         self.initialized.fill_(True)
 
     # -- inference ------------------------------------------------------------------------------------------
@@ -82,7 +102,8 @@ class ScalarKLT(nn.Module):
             raise ValueError(f"{c.shape[1]} codes given, the quantizer has {self.dim} components")
         coef = np.zeros((len(c), self.dim))
         coef[:, : c.shape[1]] = np.where(c >= 0, (c - self.num_symbols // 2) * self.step, 0.0)
-        out = coef @ self.basis.cpu().numpy().T + self.mean.cpu().numpy()
+        synthesis = self.synthesis if self.metric is not None else self.basis.T
+        out = coef @ synthesis.cpu().numpy() + self.mean.cpu().numpy()
         return out.astype(np.float32)
 
     @torch.no_grad()

@@ -53,6 +53,48 @@ def test_scalar_klt_roundtrip_error_is_bounded_by_the_step():
         q.encode(torch.full((1, 8), float("nan")))
 
 
+def test_trajectory_metric_makes_components_orthonormal_in_the_decoded_chunk():
+    from omnisat_train.tokenizer.bspline import BSpline
+
+    spline, horizon = BSpline(10, 3), 30
+    gram = spline.gram(horizon)
+    rng = np.random.default_rng(1)
+    curves = np.cumsum(rng.normal(size=(400, horizon)), axis=1) * 0.05  # smooth-ish random walks
+    ctrl = spline.fit(torch.from_numpy(curves[:, :, None]).float())[:, 0]  # [400, 10]
+    q = ScalarKLT(10, 4096, 0.02, metric=gram)
+    q.fit(ctrl)
+    a, s = q.basis.numpy(), q.synthesis.numpy()
+    np.testing.assert_allclose(a @ s, np.eye(10), atol=1e-9)  # synthesis inverts analysis
+    # Each component's synthesis row, decoded to the trajectory, is a unit vector, orthogonal to the others.
+    np.testing.assert_allclose(s @ gram @ s.T, np.eye(10), atol=1e-9)
+    decoded = s @ spline._basis(horizon).T  # [10 components, 30 steps]
+    np.testing.assert_allclose(decoded @ decoded.T, np.eye(10), atol=5e-3)  # up to the ridge the gram carries
+    codes = q.encode(ctrl)
+    traj_err = (q.decode(codes).double().numpy() - ctrl.double().numpy()) @ spline._basis(horizon).T
+    assert np.linalg.norm(traj_err, axis=1).max() <= 0.5 * 0.02 * np.sqrt(10) + 1e-4
+    with pytest.raises(ValueError, match="positive definite"):
+        ScalarKLT(10, 4096, 0.02, metric=-gram)
+
+
+def test_trajectory_klt_saves_loads_and_keeps_the_earlier_dict(panda_episodes, panda_chunks, klt_tok, tmp_path):
+    """``klt_space="trajectory"`` is written to the config (and the hash) and its synthesis matrix to the file; a
+    control-space config keeps the dict it had before the field existed."""
+    cfg = _klt_cfg(0.05)
+    traj = dataclasses.replace(cfg, groups={
+        g: dataclasses.replace(c, klt_space="trajectory") if c.scalar_step else c for g, c in cfg.groups.items()})  # fmt: skip
+    tok = OmniSATTokenizer.fit(panda_episodes, ActionLayout.single_arm(7), traj, embodiment="panda", progress=False)
+    assert "klt_space" not in klt_tok.config.to_dict()["groups"]["position"]
+    assert tok.config.to_dict()["groups"]["position"]["klt_space"] == "trajectory"
+    assert tok.content_hash != klt_tok.content_hash
+    ids = tok.encode(panda_chunks, "panda")
+    assert ids != klt_tok.encode(panda_chunks, "panda")
+    tok.save_pretrained(tmp_path / "tok")
+    loaded = OmniSATTokenizer.from_pretrained(tmp_path / "tok")
+    assert loaded.content_hash == tok.content_hash and loaded.encode(panda_chunks, "panda") == ids
+    np.testing.assert_array_equal(loaded.decode(ids, 30, "panda"), tok.decode(ids, 30, "panda"))
+    assert preset("default").groups["position"].klt_space == "trajectory"
+
+
 def test_klt_tokenizer_round_trips_and_its_rate_follows_the_step(panda_episodes, panda_chunks, klt_tok):
     ids = klt_tok.encode(panda_chunks, "panda")
     assert klt_tok.codes_per_chunk("panda") == 6 * 10 + 4  # 6 DoFs x 10 components + the tiny gripper's 4 levels
