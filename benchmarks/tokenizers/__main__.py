@@ -21,6 +21,7 @@ from benchmarks.tokenizers.methods import (
     fit_pooled,
     fit_speed,
     klt_grid,
+    klt_traj_grid,
     omnisat_grid,
     omnisat_record,
     run_baselines,
@@ -52,7 +53,7 @@ def main() -> None:
     p.add_argument("--methods", default="fast,beast,binning,omnisat", help="comma-separated method families")
     p.add_argument("--sweeps", default="grid,pooled,horizon,speed",
                    help="full-run parts: grid (every method per dataset), pooled (one OmniSAT over all datasets), "
-                   "horizon (T = 10/20/50 for OmniSAT and FAST), klt (the KLT + scalar quantizer's step x control points fronts), speed (fit on 1M chunks), throughput (encode/decode "
+                   "horizon (T = 10/20/50 for OmniSAT and FAST), klt (the KLT + scalar quantizer's step x control points fronts), klt-traj (the same, orthonormal in the trajectory's space: the default's family), speed (fit on 1M chunks), throughput (encode/decode "
                    "rates of FAST and OmniSAT back to back in the default environment (torch threads left as they are); not in the default list: run it alone)")  # fmt: skip
     p.add_argument(
         "--only", default=None, help="comma-separated method labels to run (default: all of the grid)"
@@ -111,6 +112,8 @@ def main() -> None:
                 records += run_omnisat_grid(data, args.quick, steps, only)
         if "klt" in sweeps and "omnisat" in methods and name != "bridge":
             records += run_omnisat_grid(data, args.quick, steps, only, grid=klt_grid(steps, data["T"]))
+        if "klt-traj" in sweeps and "omnisat" in methods and name != "bridge":
+            records += run_omnisat_grid(data, args.quick, steps, only, grid=klt_traj_grid(steps, data["T"]))
     spline_sets = [
         d for n, d in datas.items() if n != "bridge"
     ]  # Bridge: 10-step episodes, no 30-step window

@@ -112,9 +112,18 @@ def _klt_points(data: dict, points: tuple[tuple[int, float], ...], space: str) -
     return out
 
 
+def _front(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """The ``(error, tokens)`` points no other point beats on both (fewer tokens at a lower error)."""
+    out: list[tuple[float, float]] = []
+    for e, t in sorted(points):
+        if not out or t < out[-1][1]:
+            out.append((e, t))
+    return out
+
+
 def _at(points: list[tuple[float, float]], mae: float) -> float | None:
-    """Tokens at ``mae`` on a family's points, interpolated log-log (None outside their range)."""
-    for (e0, t0), (e1, t1) in pairwise(sorted(points)):
+    """Tokens at ``mae`` on a family's front, interpolated log-log (None outside its range)."""
+    for (e0, t0), (e1, t1) in pairwise(_front(points)):
         if e0 <= mae <= e1:
             w = (np.log(mae) - np.log(e0)) / (np.log(e1) - np.log(e0)) if e1 > e0 else 0.0
             return float(np.exp(np.log(t0) + w * (np.log(t1) - np.log(t0))))
@@ -176,24 +185,28 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--datasets", default="robosuite,puma,myodm_wrist")
     p.add_argument("--root", default=None, help="dev data folder (default: ../shared/data, else tests/data)")
     p.add_argument("--out", default=str(RESULTS))
+    p.add_argument("--report-only", action="store_true", help="rewrite the tables from --out's JSON, fit nothing")
     a = p.parse_args(argv)
     info, t0 = RunInfo.start(), time.perf_counter()
     root = Path(a.root) if a.root else default_root()
     names = ["robosuite"] if a.quick else a.datasets.split(",")
     fast = FAST_SCALES[2:5] if a.quick else FAST_SCALES
     klt = KLT_POINTS[2:5] if a.quick else KLT_POINTS
+    name = "tokenizer_entropy_bound" + ("_quick" if a.quick else "")
     records: list[dict[str, Any]] = []
+    if a.report_only:
+        saved = json.loads((Path(a.out) / f"{name}.json").read_text())
+        info, records = saved, saved["records"]
     with threadpool_limits(1, "blas"):
-        for name in names:
-            data = load_or_skip(name, root)
+        for ds in names if not a.report_only else []:
+            data = load_or_skip(ds, root)
             if data is not None:
                 records += _fast_points(data, fast)
                 for space in KLT_SPACES:
                     records += _klt_points(data, klt, space)
     rows = matched(records)
-    result = {**info.metadata(), "quick": a.quick, "records": records, "matched": rows,
-              "seconds": round(time.perf_counter() - t0, 1)}  # fmt: skip
-    name = "tokenizer_entropy_bound" + ("_quick" if a.quick else "")
+    meta = info if a.report_only else {**info.metadata(), "seconds": round(time.perf_counter() - t0, 1)}
+    result = {**meta, "quick": a.quick, "records": records, "matched": rows}
     table = _table(records, rows)
     write_results(Path(a.out), name, result, table)
     print(table)

@@ -128,6 +128,12 @@ def klt_grid(steps: int, T: int) -> list[tuple[str, Any]]:
     return grid + [(f"OmniSAT klt N20 s{st:g} K512", klt_cfg(20, st, T, steps, symbols=512)) for st in KLT_STEPS]
 
 
+def klt_traj_grid(steps: int, T: int) -> list[tuple[str, Any]]:
+    """The default's family: the KLT orthonormal in the decoded trajectory's space, 512 symbols, at N20 and N30."""
+    return [(f"OmniSAT klt-traj N{n} s{st:g}", klt_cfg(n, st, T, steps, symbols=512, space="trajectory"))
+            for n in (20, 30) for st in KLT_STEPS]  # fmt: skip
+
+
 def _omnisat_fit_settings(steps: int) -> dict[str, Any]:
     """Fit settings of every benchmark OmniSAT run (moderate batch: 2 shared cores); the fit report is skipped."""
     return {

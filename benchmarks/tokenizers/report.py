@@ -92,15 +92,18 @@ MAE_TARGETS = (3e-2, 2e-2, 1e-2, 5e-3)
 
 def family(method: str) -> str:
     """Method family for the fronts: FAST (reference order), FAST-dofmajor, BEAST, Binning, OmniSAT (the residual-VQ
-    grid), OmniSAT-klt (the KLT + scalar quantizer and the default), OmniSAT-pooled, OmniSAT-paper (the paper
-    preset, always reported on its own)."""
+    grid), OmniSAT-klt (the KLT + scalar quantizer, orthonormal in control-point space), OmniSAT-klt-traj (the same
+    orthonormal in the decoded trajectory's space, and the default), OmniSAT-pooled, OmniSAT-paper (the paper preset,
+    always reported on its own)."""
     head = method.split()[0]
     if head == "FAST-refsplit":
         return "FAST"
     if method.endswith("paper"):
         return head + "-paper" if head == "OmniSAT" else head
-    if head == "OmniSAT" and (" klt " in f" {method} " or method == "OmniSAT default"):
-        return "OmniSAT-klt"  # the KLT + scalar quantizer's grid and the default (one of its points)
+    if head == "OmniSAT" and (" klt-traj " in f" {method} " or method == "OmniSAT default"):
+        return "OmniSAT-klt-traj"  # the trajectory-space KLT's grid and the default (one of its points)
+    if head == "OmniSAT" and " klt " in f" {method} ":
+        return "OmniSAT-klt"
     return head
 
 
@@ -108,7 +111,7 @@ def families(method: str) -> list[str]:
     """The fronts a record belongs to: its :func:`family`, and for the KLT and RVQ grids also ``OmniSAT-all``, the
     best of every non-paper, non-pooled OmniSAT configuration."""
     fam = family(method)
-    return [fam, "OmniSAT-all"] if fam in ("OmniSAT", "OmniSAT-klt") else [fam]
+    return [fam, "OmniSAT-all"] if fam in ("OmniSAT", "OmniSAT-klt", "OmniSAT-klt-traj") else [fam]
 
 
 def _on_front(r: dict) -> bool:
@@ -211,7 +214,8 @@ def pareto_plot(records: list[dict], ds: str, path: Path, horizon: int | None = 
     fig, ax = plt.subplots(figsize=(9, 6))
     colors = {"FAST": "tab:blue", "FAST-refsplit": "tab:cyan", "FAST-dofmajor": "tab:purple", "BEAST": "tab:orange",
               "Binning": "tab:gray", "OmniSAT": "tab:green", "OmniSAT-pooled": "tab:olive",
-              "OmniSAT-paper": "tab:red", "OmniSAT-klt": "tab:brown"}  # fmt: skip
+              "OmniSAT-paper": "tab:red", "OmniSAT-klt": "tab:brown",
+              "OmniSAT-klt-traj": "tab:pink"}  # fmt: skip
     for fam, color in colors.items():
         pts = [r for r in rows if family(r["method"]) == fam]
         if not pts:

@@ -21,7 +21,9 @@ def test_cross_entropy_of_known_sources():
     assert abs(cross_entropy_bits(runs[:10_000], runs[10_000:], context=True) - 1.0) < 0.01
 
 
-def test_matched_error_interpolates_log_log_inside_the_range_only():
+def test_matched_error_interpolates_the_front_log_log_inside_its_range_only():
     pts = [(1e-2, 40.0), (4e-2, 10.0)]
     assert abs(_at(pts, 2e-2) - 20.0) < 1e-9  # a power law through both points
     assert _at(pts, 5e-3) is None and _at(pts, 5e-2) is None
+    # A dominated point (more tokens at a higher error) is not on the front and does not bend the line.
+    assert abs(_at([*pts, (1.2e-2, 50.0)], 2e-2) - 20.0) < 1e-9
