@@ -22,6 +22,18 @@ def _no_datasets_shutdown_sleep(monkeypatch):
     monkeypatch.setattr(datasets.config, "SLEEP_TIME_ON_THREADS_SHUTDOWN", 0, raising=False)
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch intra-op thread for a module: tiny models gain nothing from intra-op threads, and on a busy
+    2-core machine their spin-waiting makes generation ~10x slower; restored afterwards for the other modules."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 # ---- a tiny trained checkpoint, shared by the policy and serving tests (trained once per session) ----------
 
 
