@@ -58,6 +58,7 @@ def _paper_groups() -> dict[str, GroupConfig]:
 #: Chosen on robosuite and PUMA (held-out episodes; MyoDM wrist only reported): N12 leaves PUMA's real-robot motion
 #: a fit floor of 3.6e-2 (N20: 1.4e-2); step 0.1 lands near the error of FAST at scale 10 (robosuite 1.9e-2, PUMA
 #: 2.3e-2); 512 symbols leave the 2048 vocabulary ~5% fewer tokens than 1024 at equal error (docs/tokenizer.md).
+#: The KLT orthonormal in the trajectory's space (round 3): robosuite 13% fewer tokens at the same error.
 DEFAULT_CONTINUOUS = GroupConfig(
     codebook_size=512, degree=3, num_ctrl=20, scalar_step=0.1, klt_space="trajectory"
 )
