@@ -197,7 +197,9 @@ def fit_tokenizer(
         for i in train_idx:
             rs.update(eps[i])
         stats[name] = rs.finalize()
-    tok = build(cfg, layouts, stats).to(cfg.device)
+    with torch.random.fork_rng(devices=[]):  # a learned encoder's init is part of the seeded fit
+        torch.manual_seed(cfg.seed)
+        tok = build(cfg, layouts, stats).to(cfg.device)
     if cfg.bpe_vocab_size is not None and cfg.bpe_vocab_size < tok.alphabet_size:
         raise ValueError(
             f"BPE vocab_size={cfg.bpe_vocab_size} is smaller than the base alphabet ({tok.alphabet_size} symbols); "

@@ -227,6 +227,11 @@ def test_learned_encoder_trains(panda_episodes, panda_chunks):
     )  # it moved from identity
     rec = tok.decode(tok.encode(panda_chunks, "panda"), 30, "panda")
     assert np.isfinite(rec).all()
+    # The learned encoder's initial weights come from the fit's seed, not from whatever the caller's RNG holds.
+    torch.manual_seed(12345)
+    again = OmniSATTokenizer.fit(panda_episodes, ActionLayout.single_arm(7), cfg, embodiment="panda", progress=False)
+    assert again.content_hash == tok.content_hash
+    assert again.encode(panda_chunks, "panda") == tok.encode(panda_chunks, "panda")
 
 
 def test_config_round_trip():
