@@ -42,7 +42,9 @@ MATCHED_MAE = (3e-2, 2e-2, 1e-2, 5e-3)
 
 def cross_entropy_bits(train: np.ndarray, test: np.ndarray, *, context: bool) -> float:
     """Mean bits per chunk of ``test`` ``[B, S]`` symbols under per-position categoricals fitted on ``train``
-    (add-1/2 over the train alphabet plus one escape bin for symbols train never saw at any position)."""
+    (add-1/2 over every value in the two splits' range, so a symbol train never saw at a position costs what the
+    smoothing leaves it). ``context``: each position's categorical split by whether the previous symbol was the
+    previous position's most common one."""
     lo, hi = int(min(train.min(), test.min())), int(max(train.max(), test.max()))
     k = hi - lo + 1
     tr, te = train - lo, test - lo
@@ -194,9 +196,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     klt = KLT_POINTS[2:5] if a.quick else KLT_POINTS
     name = "tokenizer_entropy_bound" + ("_quick" if a.quick else "")
     records: list[dict[str, Any]] = []
-    if a.report_only:
-        saved = json.loads((Path(a.out) / f"{name}.json").read_text())
-        info, records = saved, saved["records"]
+    meta: dict[str, Any] = {}
+    if a.report_only:  # the saved run's records and metadata, the tables made again
+        meta = json.loads((Path(a.out) / f"{name}.json").read_text())
+        records = meta.pop("records")
+        meta.pop("matched", None)
     with threadpool_limits(1, "blas"):
         for ds in names if not a.report_only else []:
             data = load_or_skip(ds, root)
@@ -205,7 +209,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 for space in KLT_SPACES:
                     records += _klt_points(data, klt, space)
     rows = matched(records)
-    meta = info if a.report_only else {**info.metadata(), "seconds": round(time.perf_counter() - t0, 1)}
+    if not a.report_only:
+        meta = {**info.metadata(), "seconds": round(time.perf_counter() - t0, 1)}
     result = {**meta, "quick": a.quick, "records": records, "matched": rows}
     table = _table(records, rows)
     write_results(Path(a.out), name, result, table)
