@@ -79,8 +79,8 @@ class BCPolicy:
         t0 = time.perf_counter()
         state = np.stack([o["state"] for o in observations])
         images = np.stack([o["images"][self.view] for o in observations]) if self.use_images else None
-        out = self.net(torch.as_tensor(self._features(state, images, [o["instruction"] for o in observations]))).numpy().reshape(len(observations),
-                                                                                      self.horizon, -1)  # fmt: skip
+        feats = self._features(state, images, [o["instruction"] for o in observations])
+        out = self.net(torch.as_tensor(feats)).numpy().reshape(len(observations), self.horizon, -1)
         dt = (time.perf_counter() - t0) / len(observations)
         # A chunk is not a token packet: always valid, 0 tokens; latency is the per-observation share of the call.
         return [PolicyOutput(actions=a, valid=True, num_tokens=0, latency_s=dt) for a in out]

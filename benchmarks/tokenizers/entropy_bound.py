@@ -62,20 +62,28 @@ def cross_entropy_bits(train: np.ndarray, test: np.ndarray, *, context: bool) ->
     return float(bits.mean())
 
 
-def _record(name: str, family: str, data: dict, tok: Any, train_sym: np.ndarray, test_sym: np.ndarray,
-            mae: float, tokens: float) -> dict[str, Any]:  # fmt: skip
+def _record(name: str, family: str, data: dict, tok: Any, emb: str | None, train_sym: np.ndarray,
+            test_sym: np.ndarray) -> dict[str, Any]:  # fmt: skip
+    """One point: the tokenizer's real BPE tokens and error on the test chunks, and the ideal tokens of its symbol
+    streams (``train_sym`` / ``test_sym``, ``[B, S]``) under both models."""
+    from benchmarks.tokenizers.measure import _errors
+
+    test = data["test_chunks"]
+    rep = tok.encode_report(test, embodiment=emb)  # held-out chunks beyond the fitted range clip, as they encode
+    mae = _errors(data, test, tok.decode(rep.ids, data["T"], embodiment=emb))["mae_norm"]
     log_v = np.log2(tok.vocab_size)
-    dc = len(data["layout"].coded_dims)
     h_pos = cross_entropy_bits(train_sym, test_sym, context=False)
     h_ctx = cross_entropy_bits(train_sym, test_sym, context=True)
-    return {"dataset": data["name"], "method": name, "family": family, "mae_norm": mae, "tokens_bpe": tokens,
-            "bits_pos": h_pos, "bits_pos_prev": h_ctx, "tokens_ideal_pos": h_pos / log_v,
-            "tokens_ideal_pos_prev": h_ctx / log_v, "symbols_per_chunk": int(test_sym.shape[1]),
-            "values": data["T"] * dc, "vocab_size": int(tok.vocab_size)}  # fmt: skip
+    rec = {"dataset": data["name"], "method": name, "family": family, "mae_norm": mae,
+           "tokens_bpe": float(np.mean([len(i) for i in rep.ids])), "bits_pos": h_pos, "bits_pos_prev": h_ctx,
+           "tokens_ideal_pos": h_pos / log_v, "tokens_ideal_pos_prev": h_ctx / log_v,
+           "symbols_per_chunk": int(test_sym.shape[1]), "values": data["T"] * len(data["layout"].coded_dims),
+           "vocab_size": int(tok.vocab_size)}  # fmt: skip
+    print(json.dumps({k: rec[k] for k in ("method", "mae_norm", "tokens_bpe", "tokens_ideal_pos_prev")}))
+    return rec
 
 
 def _fast_points(data: dict, scales: tuple[int, ...]) -> list[dict[str, Any]]:
-    from benchmarks.tokenizers.measure import _errors
     from benchmarks.tokenizers.methods import fit_baseline
     from omnisat_train.tokenizer.baselines.fast import FASTConfig
 
@@ -83,34 +91,22 @@ def _fast_points(data: dict, scales: tuple[int, ...]) -> list[dict[str, Any]]:
     for s in scales:
         tok = fit_baseline("fast", data["name"], data["train_chunks"], data["layout"],
                            FASTConfig(scale=s, vocab_size=2048, order="dof"))  # fmt: skip
-        test, train = data["test_chunks"], data["train_chunks"]
-        rep = tok.encode_report(test)
-        mae = _errors(data, test, tok.decode(rep.ids, data["T"]))["mae_norm"]
-        sym_tr, sym_te = (np.clip(tok._ints(tok.normalize(x)), tok.min_token, tok.max_token)  # as encode clips
-                          for x in (train, test))  # fmt: skip
-        tokens = float(np.mean([len(i) for i in rep.ids]))
-        out.append(_record(f"FAST-dofmajor s{s}", "FAST", data, tok, sym_tr, sym_te, mae, tokens))
-        print(json.dumps({k: out[-1][k] for k in ("method", "mae_norm", "tokens_bpe", "tokens_ideal_pos_prev")}))
+        sym_tr, sym_te = (np.clip(tok._ints(tok.normalize(data[k])), tok.min_token, tok.max_token)  # as encode clips
+                          for k in ("train_chunks", "test_chunks"))  # fmt: skip
+        out.append(_record(f"FAST-dofmajor s{s}", "FAST", data, tok, None, sym_tr, sym_te))
     return out
 
 
 def _klt_points(data: dict, points: tuple[tuple[int, float], ...], space: str) -> list[dict[str, Any]]:
-    from benchmarks.tokenizers.measure import _errors
     from benchmarks.tokenizers.methods import fit_omnisat, klt_cfg
 
     out = []
     emb = data["name"]
     for n, step in points:
         tok, _ = fit_omnisat(data, klt_cfg(n, step, data["T"], steps=200, symbols=512, space=space))
-        test, train = data["test_chunks"], data["train_chunks"]
-        rep = tok.encode_report(test, embodiment=emb)
-        mae = _errors(data, test, tok.decode(rep.ids, data["T"], embodiment=emb))["mae_norm"]
-        sym_tr = tok.encode_codes(train, emb, clip=True)
-        sym_te = tok.encode_codes(test, emb, clip=True)
-        tokens = float(np.mean([len(i) for i in rep.ids]))
+        sym_tr, sym_te = (tok.encode_codes(data[k], emb, clip=True) for k in ("train_chunks", "test_chunks"))
         label = f"OmniSAT klt{'-traj' if space == 'trajectory' else ''} N{n} s{step:g}"
-        out.append(_record(label, KLT_SPACES[space], data, tok, sym_tr, sym_te, mae, tokens))
-        print(json.dumps({k: out[-1][k] for k in ("method", "mae_norm", "tokens_bpe", "tokens_ideal_pos_prev")}))
+        out.append(_record(label, KLT_SPACES[space], data, tok, emb, sym_tr, sym_te))
     return out
 
 

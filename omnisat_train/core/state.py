@@ -154,8 +154,9 @@ def init_state_embeddings(model: Any, text_tokenizer: Any, *, seed: int = 0) -> 
 
     Bin ``k`` starts at ``(1 - u)·a + u·b`` (``u = k / (bins - 1)``; ``a``, ``b`` random, at the scale of the
     existing rows): neighbouring bins start as neighbours, so a value the training data holds rarely is read
-    like its neighbours from the first step (training then moves each row freely). Returns False when the tokenizer has no state tokens. Call it on
-    the unwrapped model before ``accelerator.prepare`` (under ZeRO-3 the rows are gathered)."""
+    like its neighbours from the first step (training then moves each row freely). Returns False when the
+    tokenizer has no state tokens. Call it on the unwrapped model before ``accelerator.prepare`` (under ZeRO-3 the
+    rows are gathered)."""
     import torch
 
     from omnisat_train.core.vocab import _gathered
