@@ -141,12 +141,17 @@ def state_token_lookup(text_tokenizer: Any, bins: int) -> np.ndarray | None:
     return np.asarray(ids[:bins], dtype=np.int64)
 
 
+def _held_state_tokens(text_tokenizer: Any) -> np.ndarray | None:
+    """The ids of every state token the tokenizer holds, bin order (None: none; a gap in their numbering is an
+    error)."""
+    bins = sum(1 for name in text_tokenizer.get_vocab() if name.startswith("<|state "))
+    return state_token_lookup(text_tokenizer, bins) if bins else None  # numbered 0 .. bins-1, nothing else
+
+
 def state_token_count(text_tokenizer: Any) -> int:
     """How many state tokens the tokenizer holds (0: none; a gap in their numbering is an error)."""
-    bins = sum(1 for name in text_tokenizer.get_vocab() if name.startswith("<|state "))
-    if bins:
-        state_token_lookup(text_tokenizer, bins)  # numbered 0 .. bins-1, nothing else
-    return bins
+    held = _held_state_tokens(text_tokenizer)
+    return 0 if held is None else len(held)
 
 
 def init_state_embeddings(model: Any, text_tokenizer: Any, *, seed: int = 0) -> bool:
@@ -161,10 +166,10 @@ def init_state_embeddings(model: Any, text_tokenizer: Any, *, seed: int = 0) -> 
 
     from omnisat_train.core.vocab import _gathered
 
-    bins = state_token_count(text_tokenizer)
-    if bins < 2:
+    lookup = _held_state_tokens(text_tokenizer)
+    if lookup is None or len(lookup) < 2:
         return False
-    lookup = state_token_lookup(text_tokenizer, bins)
+    bins = len(lookup)
     weight = model.get_input_embeddings().weight
     with _gathered([weight]), torch.no_grad():
         if int(lookup.max()) >= weight.shape[0]:
