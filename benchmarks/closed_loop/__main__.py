@@ -8,13 +8,14 @@ For each tokenizer (and seed): build the shards (cached under ``--work``), train
 ``--steps`` with a checkpoint every ``--every`` steps, run every checkpoint in closed loop on ``--eval-episodes``
 unseen seeded layouts per task; plus the calibration baseline (an MLP behaviour-cloning policy on the same
 observations, ``bc.py``). Writes ``closed_loop.{json,md}`` and ``closed_loop_success.png`` (success vs training
-wall-clock per task and tokenizer) to ``--out``, and the last checkpoint's rollout GIFs to ``--out/closed_loop_videos``.
+wall-clock per task and tokenizer) to ``--out``, and the last checkpoint's rollout GIFs to ``--out/<name>_videos``.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import tempfile
 import time
@@ -51,6 +52,17 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", default=str(RESULTS))
     p.add_argument("--name", default=None, help="result file stem (default closed_loop, closed_loop_quick)")
     return p.parse_args(argv)
+
+
+def _cell_key(tok: str, seed: int, a: argparse.Namespace, data_cfg: SimDataConfig, loop_cfg: Any) -> str:
+    """``<tokenizer>_seed<seed>_<steps>_every<every>_<digest>``: the digest covers the recipe, the data config, the
+    closed loop and the device, so a cell is never reused for a run that would train or evaluate differently."""
+    from omnisat_train.training.registry import get_config
+
+    parts = {"recipe": dataclasses.asdict(get_config(a.recipe)), "data": dataclasses.asdict(data_cfg),
+             "loop": dataclasses.asdict(loop_cfg), "quick": a.quick, "device": a.device}  # fmt: skip
+    digest = hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:10]
+    return f"{tok}_seed{seed}_{a.steps}_every{a.every}_{digest}"
 
 
 def _table(cells: list[Any], bc: dict[str, float] | None, tasks: list[str]) -> str:
@@ -94,7 +106,8 @@ def _diagnose(a: argparse.Namespace, cells: list[Any], work: Path, data_cfg: Any
     out = {}
     for c in cells:
         if c.steps:
-            ckpt = work / "runs" / f"{c.tokenizer}_seed{c.seed}" / "checkpoints" / f"{c.steps[-1]:06d}"
+            run = c.run_name or f"{c.tokenizer}_seed{c.seed}"  # cells cached before run_name was recorded
+            ckpt = work / "runs" / run / "checkpoints" / f"{c.steps[-1]:06d}"
             policy = Policy.from_pretrained(ckpt, device=a.device)
             out[f"{c.tokenizer} s{c.seed}"] = open_loop_mae(policy, eps, **kw)
             out[f"{c.tokenizer} s{c.seed} (train)"] = open_loop_mae(policy, seen, **kw)
@@ -154,7 +167,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     loop_cfg = ClosedLoopConfig(tasks=tuple(tasks), episodes=a.eval_episodes, execute_steps=a.execute_steps,
                                 max_steps=40 if a.quick else ClosedLoopConfig.max_steps,
                                 videos_per_task=1 if a.quick else 2)  # fmt: skip
-    videos = out / ("closed_loop_quick_videos" if a.quick else "closed_loop_videos")
+    name = a.name or ("closed_loop_quick" if a.quick else "closed_loop")
+    videos = out / f"{name}_videos"
     cells, t0 = [], time.perf_counter()
     # One set of environments for every evaluation of the benchmark (each is ~115 MB; building one takes ~2-3 s).
     pool = EnvPool()
@@ -162,14 +176,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for tok in a.tokenizers.split(","):
             artifacts = build_sim_data(work, data_cfg, tokenizer=tok, progress=not a.quick)
             for seed in (int(s) for s in a.seeds.split(",")):
-                # A finished cell is reused (the work folder fixes the data; the name, the budget and the loop).
-                done = work / "cells" / f"{tok}_seed{seed}_{a.steps}_every{a.every}_{a.eval_episodes}ep.json"
+                # A finished cell is reused: the work folder fixes the data, the key everything else.
+                key = _cell_key(tok, seed, a, data_cfg, loop_cfg)
+                done = work / "cells" / f"{key}.json"
                 if done.is_file():
                     cells.append(CellResult(**json.loads(done.read_text())))
                     continue
                 cells.append(run_cell(artifacts, loop_cfg, tokenizer=tok, seed=seed, steps=a.steps, every=a.every,
                                       run_root=work / "runs", quick=a.quick, video_dir=videos / tok,
-                                      recipe_name=a.recipe, device=a.device, pool=pool))  # fmt: skip
+                                      recipe_name=a.recipe, device=a.device, pool=pool, run_name=key))  # fmt: skip
                 atomic_write_json(done, dataclasses.asdict(cells[-1]))
         bc = None
         if not a.no_bc:
@@ -195,7 +210,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "open_loop_mae": open_loop,
         "seconds": round(time.perf_counter() - t0, 1),
     }
-    name = a.name or ("closed_loop_quick" if a.quick else "closed_loop")
     table = _table(cells, bc, tasks) + (_mae_table(open_loop, tasks) if open_loop else "")
     write_results(out, name, result, table)
     _plot(cells, tasks, out / f"{name}_success.png")

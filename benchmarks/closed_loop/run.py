@@ -28,10 +28,12 @@ class CellResult:
     tokens_per_chunk: float = float("nan")
     wall_seconds: float = 0.0
     """Training + closed-loop evaluations."""
+    run_name: str = ""
+    """The training run's folder under the work folder's ``runs/`` (its checkpoints)."""
 
 
 def recipe(artifacts: Any, *, tokenizer: str, seed: int, steps: int, every: int, run_root: Path, quick: bool,
-           name: str = "metaworld_cpu"):  # fmt: skip
+           name: str = "metaworld_cpu", run_name: str | None = None):  # fmt: skip
     """Recipe ``name`` pointed at ``artifacts`` (a :class:`~omnisat_train.sim.pipeline.SimArtifacts`)."""
     from omnisat_train.training.registry import get_config
 
@@ -48,13 +50,13 @@ def recipe(artifacts: Any, *, tokenizer: str, seed: int, steps: int, every: int,
                                                                                            max(1, steps // 10))),
         checkpoint=dataclasses.replace(base.checkpoint, every_steps=every, keep_last=100),
         eval=dataclasses.replace(base.eval, holdout_episodes=1) if quick else base.eval,
-        output_dir=str(run_root), run_name=f"{tokenizer}_seed{seed}",
+        output_dir=str(run_root), run_name=run_name or f"{tokenizer}_seed{seed}",
     )  # fmt: skip
 
 
 def run_cell(artifacts: Any, loop_cfg: Any, *, tokenizer: str, seed: int, steps: int, every: int, run_root: Path,
              quick: bool, video_dir: Path | None, recipe_name: str = "metaworld_cpu", device: str = "cpu",
-             pool: Any = None) -> CellResult:  # fmt: skip
+             pool: Any = None, run_name: str | None = None) -> CellResult:  # fmt: skip
     """Train one run; every checkpoint is evaluated in closed loop by the trainer's ``on_checkpoint`` hook (the
     dashboard path), so ``eval/success/<task>`` is in the run's metrics too."""
     from omnisat_train.sim.closed_loop import checkpoint_hook
@@ -62,7 +64,7 @@ def run_cell(artifacts: Any, loop_cfg: Any, *, tokenizer: str, seed: int, steps:
     from omnisat_train.training.trainer import train
 
     cfg = recipe(artifacts, tokenizer=tokenizer, seed=seed, steps=steps, every=every, run_root=run_root,
-                 quick=quick, name=recipe_name)  # fmt: skip
+                 quick=quick, name=recipe_name, run_name=run_name)  # fmt: skip
     elapsed: dict[int, float] = {}
     clock = [0.0]
 
@@ -80,7 +82,7 @@ def run_cell(artifacts: Any, loop_cfg: Any, *, tokenizer: str, seed: int, steps:
         if pool is None:
             hook.pool.close()
     cell = CellResult(tokenizer=tokenizer, seed=seed, loss_start=result.summary.get("loss_start", float("nan")),
-                      loss_end=result.summary.get("loss_end", float("nan")))  # fmt: skip
+                      loss_end=result.summary.get("loss_end", float("nan")), run_name=cfg.run_name)  # fmt: skip
     for step, report in reports:
         cell.steps.append(step)
         cell.train_seconds.append(round(elapsed.get(step, float("nan")), 2))

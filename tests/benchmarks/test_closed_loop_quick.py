@@ -33,7 +33,9 @@ def test_quick_benchmark_writes_results_and_logs_success(tmp_path):
                         "fast s0 (train)", "MLP BC (train)"}  # fmt: skip
     assert all(0.0 <= m["reach-v3"] < 2.0 for m in mae.values())
     # The hook logged the closed-loop metrics and the video into the run's metrics (the dashboard path).
-    metrics = [json.loads(line) for line in (tmp_path / "w" / "runs" / "omnisat_seed0" / "metrics.jsonl").open()]
+    run = tmp_path / "w" / "runs" / cells["omnisat"]["run_name"]
+    assert cells["omnisat"]["run_name"].startswith("omnisat_seed0_2_every2_")  # the cell key names the run
+    metrics = [json.loads(line) for line in (run / "metrics.jsonl").open()]
     at2 = {k: v for m in metrics if m["step"] == 2 for k, v in m.items()}
     assert "eval/success/reach-v3" in at2 and at2["eval/video/reach-v3"].endswith(".gif")
     # The demos are a LeRobot dataset; the work folder is reused (the second tokenizer did not re-record).
@@ -42,7 +44,6 @@ def test_quick_benchmark_writes_results_and_logs_success(tmp_path):
     # The same checkpoint through the CLI: closed-loop eval (one short episode) writes its metrics next to it.
     from omnisat_train.cli import main as cli
 
-    run = tmp_path / "w" / "runs" / "omnisat_seed0"
     assert cli(["eval", str(run), "--mode", "sim", "--tasks", "reach-v3", "--episodes", "1", "--max-steps", "16",
                 "--videos", str(tmp_path / "gifs")]) == 0  # fmt: skip
     written = json.loads((run / "checkpoints" / "000002" / "eval_sim.json").read_text())
