@@ -95,10 +95,10 @@ def _diagnose(a: argparse.Namespace, cells: list[Any], work: Path, data_cfg: Any
     from omnisat_train.episodes.episode import Episode
     from omnisat_train.policy import Policy
     from omnisat_train.sim.demos import CAMERA_KEY, EMBODIMENT
-    from omnisat_train.sim.pipeline import demo_tail_steps, embodiment_spec
+    from omnisat_train.sim.pipeline import embodiment_spec
 
     eps = validation_episodes(tasks, a.diagnose_episodes, image_size=data_cfg.image_size, camera=data_cfg.camera,
-                              tail_steps=demo_tail_steps(data_cfg))  # the same windows as the training demos
+                              tail_steps=data_cfg.demo_tail_steps)  # the same windows as the training demos
     train = [e for e in read_spec_episodes(embodiment_spec(work / "demos", data_cfg)) if isinstance(e, Episode)]
     seen = training_episodes(train, tasks, a.diagnose_episodes)
     kw = {"embodiment": EMBODIMENT, "view": CAMERA_KEY.format(data_cfg.camera), "horizon": data_cfg.chunk_steps,

@@ -61,6 +61,11 @@ class SimDataConfig:
     vq_epochs: float | None = None
     """Epochs of the VQ-VAE fit over the demo keyframes (None: ``fit_vqvae``'s measured default)."""
 
+    @property
+    def demo_tail_steps(self) -> int:
+        """The demonstrations' steps after success: ``tail_steps``, or the chunk length when unset."""
+        return self.chunk_steps if self.tail_steps is None else self.tail_steps
+
 
 @dataclass
 class SimArtifacts:
@@ -109,11 +114,6 @@ def fit_tokenizer(name: str, episodes: list[np.ndarray], chunk_steps: int, out: 
     return tok
 
 
-def demo_tail_steps(cfg: SimDataConfig) -> int:
-    """The demonstrations' steps after success: ``cfg.tail_steps``, or the chunk length when unset."""
-    return cfg.chunk_steps if cfg.tail_steps is None else cfg.tail_steps
-
-
 def _check_demos(demos: Path, cfg: SimDataConfig) -> None:
     """A reused work folder must hold the demonstrations ``cfg`` asks for (they are cached, never re-recorded)."""
     path = demos / "meta" / "omnisat_demos.json"
@@ -121,7 +121,7 @@ def _check_demos(demos: Path, cfg: SimDataConfig) -> None:
         return
     rec = json.loads(path.read_text())
     want = {"tasks": sorted(cfg.tasks), "episodes": cfg.episodes_per_task, "action_noise": cfg.action_noise,
-            "tail_steps": demo_tail_steps(cfg), "image_size": cfg.image_size, "camera": cfg.camera}  # fmt: skip
+            "tail_steps": cfg.demo_tail_steps, "image_size": cfg.image_size, "camera": cfg.camera}  # fmt: skip
     got = {"tasks": sorted(rec["tasks"]), "episodes": min(t["kept"] for t in rec["tasks"].values()),
            "action_noise": rec["action_noise"], "tail_steps": rec.get("tail_steps", 0),  # older folders: none
            "image_size": rec["image_size"], "camera": rec["camera"]}  # fmt: skip
@@ -148,7 +148,7 @@ def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = 
     demos = root / "demos"
     if not (demos / "meta" / "info.json").is_file():
         record_demos(cfg.tasks, cfg.episodes_per_task, demos, image_size=cfg.image_size, camera=cfg.camera,
-                     action_noise=cfg.action_noise, tail_steps=demo_tail_steps(cfg), progress=progress)  # fmt: skip
+                     action_noise=cfg.action_noise, tail_steps=cfg.demo_tail_steps, progress=progress)  # fmt: skip
     _check_demos(demos, cfg)
     spec = embodiment_spec(demos, cfg)
     episodes = [e for e in read_spec_episodes(spec) if isinstance(e, Episode)]
