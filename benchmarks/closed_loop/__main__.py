@@ -43,6 +43,8 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--state-bins", type=int, default=SimDataConfig.state_bins, help="bins per state dimension")
     p.add_argument("--state-digits", action="store_true",
                    help="the state as digits (~4 tokens per dimension, pi0-FAST's way) instead of one state token each")
+    p.add_argument("--state-jitter", type=int, default=0,
+                   help="move each training state token up to this many bins (data.state_jitter; 0: off)")
     p.add_argument("--recipe", default="metaworld_cpu", help="training recipe (metaworld_gpu on one GPU)")
     p.add_argument("--device", default="cpu", help="where the closed-loop policy runs (cuda with metaworld_gpu)")
     p.add_argument("--no-bc", action="store_true", help="skip the MLP behaviour-cloning baseline")
@@ -60,7 +62,8 @@ def _cell_key(tok: str, seed: int, a: argparse.Namespace, data_cfg: SimDataConfi
     from omnisat_train.training.registry import get_config
 
     parts = {"recipe": dataclasses.asdict(get_config(a.recipe)), "data": dataclasses.asdict(data_cfg),
-             "loop": dataclasses.asdict(loop_cfg), "quick": a.quick, "device": a.device}  # fmt: skip
+             "loop": dataclasses.asdict(loop_cfg), "quick": a.quick, "device": a.device,
+             "state_jitter": a.state_jitter}  # fmt: skip
     digest = hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:10]
     return f"{tok}_seed{seed}_{a.steps}_every{a.every}_{digest}"
 
@@ -184,7 +187,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     continue
                 cells.append(run_cell(artifacts, loop_cfg, tokenizer=tok, seed=seed, steps=a.steps, every=a.every,
                                       run_root=work / "runs", quick=a.quick, video_dir=videos / tok,
-                                      recipe_name=a.recipe, device=a.device, pool=pool, run_name=key))  # fmt: skip
+                                      recipe_name=a.recipe, device=a.device, pool=pool, run_name=key,
+                                      state_jitter=a.state_jitter))  # fmt: skip
                 atomic_write_json(done, dataclasses.asdict(cells[-1]))
         bc = None
         if not a.no_bc:
@@ -205,6 +209,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "data": dataclasses.asdict(data_cfg),
         "loop": dataclasses.asdict(loop_cfg),
         "steps": a.steps,
+        "state_jitter": a.state_jitter,
         "cells": [dataclasses.asdict(c) for c in cells],
         "bc": bc,
         "open_loop_mae": open_loop,

@@ -182,3 +182,53 @@ def init_state_embeddings(model: Any, text_tokenizer: Any, *, seed: int = 0) -> 
         weight[torch.as_tensor(lookup)] = rows.to(weight.dtype)
     return True
 
+
+
+# ------------------------------------------------------------------------------------------------ augmentation
+class StateJitter:
+    """Training-time augmentation: every state token in a batch moves to a bin up to ``max_shift`` away (uniform
+    integer in ``[-max_shift, max_shift]``, clipped to the end bins).
+
+    Why: with a few hundred demonstrations a small decoder keys each one by its exact state tokens and memorizes
+    its actions (``docs/closed_loop.md``: open-loop error 0.007 on its training demos, 0.05-0.17 on unseen
+    layouts). Jittered bins carry the same targets, so neighbouring bins must read alike. Only inputs move: state
+    tokens are context, never loss targets. Draws come from torch's global generator, which checkpoints save and
+    resume restores, so a resumed run jitters as the uninterrupted one would."""
+
+    def __init__(self, lookup: np.ndarray, max_shift: int) -> None:
+        import torch
+
+        if max_shift < 1:
+            raise ValueError(f"StateJitter: max_shift must be >= 1, got {max_shift}")
+        ids = torch.as_tensor(np.asarray(lookup, dtype=np.int64))
+        if ids.ndim != 1 or len(ids) < 2:
+            raise ValueError(f"StateJitter: lookup must hold >= 2 state token ids, got shape {tuple(ids.shape)}")
+        self.ids, self.max_shift = ids, int(max_shift)
+        self.bin_of = torch.full((int(ids.max()) + 1,), -1, dtype=torch.long)
+        self.bin_of[ids] = torch.arange(len(ids))
+
+    @classmethod
+    def for_tokenizer(cls, text_tokenizer: Any, max_shift: int) -> StateJitter:
+        """The jitter over the state tokens ``text_tokenizer`` holds (none held is an error: a state written as
+        digits has no bins to move)."""
+        lookup = _held_state_tokens(text_tokenizer)
+        if lookup is None:
+            raise ValueError("state jitter needs state tokens (<|state 0000|> ..) in the text tokenizer; it holds "
+                             "none (a state written as digits cannot be jittered)")  # fmt: skip
+        return cls(lookup, max_shift)
+
+    def __call__(self, input_ids: Any) -> Any:
+        """``input_ids`` (a long tensor, any shape) with every state token moved; other ids unchanged (a new
+        tensor; the input is not modified)."""
+        import torch
+
+        top = len(self.bin_of) - 1
+        bins = self.bin_of[input_ids.clamp(0, top)]
+        bins = torch.where((input_ids >= 0) & (input_ids <= top), bins, -1)
+        hit = bins >= 0
+        if not bool(hit.any()):
+            return input_ids
+        shift = torch.randint(-self.max_shift, self.max_shift + 1, (int(hit.sum()),))
+        out = input_ids.clone()
+        out[hit] = self.ids[(bins[hit] + shift).clamp(0, len(self.ids) - 1)].to(out.dtype)
+        return out

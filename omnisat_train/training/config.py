@@ -116,11 +116,15 @@ class DataConfig:
     max_frames: int | None = None
     """Keyframes per sample at most (None: as many as fit ``seq_len``). 1 trains a policy that sees only the
     current frame, which is what the inference prompt of :class:`~omnisat_train.policy.Policy` holds."""
+    state_jitter: int = 0
+    """Training augmentation: move every state token up to this many bins (uniform, clipped to the end bins;
+    0: off). Needs state tokens in the text tokenizer (:class:`~omnisat_train.core.state.StateJitter`)."""
 
     def __post_init__(self) -> None:
         _check(self.seq_len >= 16, f"data.seq_len must be >= 16, got {self.seq_len}")
         _check(self.max_frames is None or self.max_frames >= 1, "data.max_frames must be >= 1 or None")
         _check(self.num_workers >= 0, "data.num_workers must be >= 0")
+        _check(self.state_jitter >= 0, f"data.state_jitter must be >= 0, got {self.state_jitter}")
 
 
 @dataclass(frozen=True)

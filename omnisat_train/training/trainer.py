@@ -6,7 +6,7 @@
         .evaluator               held-back episodes, decoded in original units, every eval.every_steps
         .metrics                 the logged window, its cadence, the run's totals (JSONL + wandb)
     Trainer.train()              resume -> loop of step() -> account -> preempted? -> periodic work -> finish
-    Trainer.step(micro_batches)  accumulate -> autocast -> backward -> clip on sync -> step (:mod:`.step`)
+    Trainer.step(micro_batches)  (state jitter ->) accumulate -> autocast -> backward -> clip on sync -> step (:mod:`.step`)
 
 A step whose loss is NaN/inf on any rank is skipped (counted as ``health/nonfinite_steps``); after
 ``train.nonfinite_patience`` in a row the run stops with a checkpoint of the last good weights. SIGTERM/SIGUSR1
@@ -23,7 +23,7 @@ import logging
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -31,6 +31,7 @@ import torch
 
 from omnisat_train.core.packing import PackedBatch, PackingCollator
 from omnisat_train.core.sequence import SampleBuilder, SampleConfig
+from omnisat_train.core.state import StateJitter
 from omnisat_train.core.vision import ImageLayout
 from omnisat_train.data.loader import MixtureLoader, Packing
 from omnisat_train.data.mixing import SourceIndex
@@ -165,6 +166,9 @@ class Trainer:
             mask_dtype=self._compute_dtype(),
         )  # fmt: skip
         self._sources = full
+        # Bins of the state tokens move in training inputs only (a regularizer; evaluation reads the true state).
+        self.state_jitter = (StateJitter.for_tokenizer(d.text_tokenizer, cfg.data.state_jitter)
+                             if cfg.data.state_jitter else None)  # fmt: skip
 
     def _build_model(self) -> None:
         """The decoder + the action vocab (before prepare: ZeRO-3 partitions whatever shape prepare sees), the
@@ -245,6 +249,8 @@ class Trainer:
     # ---- one step ----------------------------------------------------------------------------------------------
     def step(self, micro_batches: Sequence[PackedBatch]) -> StepResult:
         """One optimizer step on this rank's ``ga`` micro-batches (every rank calls it with as many)."""
+        if self.state_jitter is not None:
+            micro_batches = [replace(b, input_ids=self.state_jitter(b.input_ids)) for b in micro_batches]
         return train_step(
             self.model, self.optimizer, self.scheduler, self.accelerator, micro_batches, embodiments=self.embodiments,
             loss_config=self.cfg.loss, clip_grad_norm=self.cfg.train.clip_grad_norm, flops_of=self.metrics.flops_of,

@@ -12,6 +12,7 @@ from omnisat_train.core.records import TokenType
 from omnisat_train.core.sequence import SampleBuilder, SampleConfig
 from omnisat_train.core.state import (
     STATE_TOKEN,
+    StateJitter,
     StateQuantizer,
     add_state_tokens,
     init_state_embeddings,
@@ -118,3 +119,33 @@ def test_state_tokens_one_id_per_dimension_ordered_rows(text_tokenizer):
     assert float(rows[0].std()) == pytest.approx(float(other.std()), rel=0.3)
     assert (w[:n] == other).all()  # nothing else moved
     assert not init_state_embeddings(tiny_emu3(len(text_tokenizer)), text_tokenizer)
+
+
+def test_state_jitter_moves_only_state_tokens_within_the_shift(text_tokenizer):
+    import torch
+
+    tok = copy.deepcopy(text_tokenizer)
+    add_state_tokens(tok, 16)
+    lookup = state_token_lookup(tok, 16)
+    jitter = StateJitter.for_tokenizer(tok, 3)
+    bins = torch.tensor([0, 15, 7, 1, 14] * 400)
+    other = torch.tensor([5, 9, int(lookup.max()) + 1, int(lookup.min()) - 1, 0] * 400)  # text ids, around the range
+    ids = torch.stack([torch.as_tensor(lookup)[bins], other])
+    before = ids.clone()
+    torch.manual_seed(0)
+    out = jitter(ids)
+    assert (ids == before).all() and out.dtype == ids.dtype  # the input is not modified
+    assert (out[1] == other).all()  # nothing but state tokens moves
+    moved = torch.as_tensor(np.searchsorted(lookup, out[0].numpy()))
+    assert (torch.as_tensor(lookup)[moved] == out[0]).all()  # still a state token
+    shift = moved - bins
+    assert int(shift.abs().max()) == 3 and set(shift[bins == 7].tolist()) == set(range(-3, 4))
+    assert int(moved.min()) == 0 and int(moved.max()) == 15  # clipped at the end bins, never beyond
+    assert (moved[bins == 0] <= 3).all() and (moved[bins == 15] >= 12).all()
+    assert abs(float(shift[bins == 7].float().mean())) < 0.3  # unbiased inside the range
+    torch.manual_seed(0)
+    assert (jitter(ids) == out).all()  # torch's generator drives it: a restored RNG state repeats it
+    with pytest.raises(ValueError, match="needs state tokens"):
+        StateJitter.for_tokenizer(text_tokenizer, 3)
+    with pytest.raises(ValueError, match="max_shift must be >= 1"):
+        StateJitter(lookup, 0)

@@ -393,3 +393,12 @@ def test_gradient_checkpointing_and_bf16_autocast(smoke_dir, tmp_path, straight)
         smoke_cfg(smoke_dir, tmp_path / "bf16", "--train.mixed_precision", "bf16"), on_step=sigterm_at(2)
     )
     assert bf16.losses == pytest.approx(straight.losses[:2], rel=2e-2) and bf16.losses != straight.losses[:2]
+
+
+def test_state_jitter_without_state_tokens_is_refused(smoke_dir, tmp_path):
+    with pytest.raises(ValueError, match="state jitter needs state tokens"):
+        trainer.Trainer(smoke_cfg(smoke_dir, tmp_path, "--data.state_jitter", "2"))
+    from omnisat_train.training.config import DataConfig
+
+    with pytest.raises(ValueError, match=r"data\.state_jitter must be >= 0"):
+        DataConfig(state_jitter=-1)
