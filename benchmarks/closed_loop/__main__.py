@@ -84,13 +84,14 @@ def _table(cells: list[Any], bc: dict[str, float] | None, tasks: list[str]) -> s
 
 
 def _diagnose(a: argparse.Namespace, cells: list[Any], work: Path, data_cfg: Any, bc: Any,
-              tasks: list[str]) -> dict[str, dict[str, float]]:  # fmt: skip
+              tasks: list[str]) -> tuple[dict[str, dict[str, float]], dict[str, dict[str, dict[str, float]]]]:  # fmt: skip
     """Open-loop chunk error on unseen expert episodes (each final token policy, the BC baseline, a constant),
     and the same on training demonstrations (``... (train)`` rows: a low train / high unseen error is
-    memorization)."""
+    memorization); and the tails of the unseen chunk errors per policy (``error_tails``)."""
     from benchmarks.closed_loop.diagnose import (
         constant_mae,
-        open_loop_mae,
+        error_tails,
+        open_loop_errors,
         training_episodes,
         validation_episodes,
     )
@@ -106,20 +107,24 @@ def _diagnose(a: argparse.Namespace, cells: list[Any], work: Path, data_cfg: Any
     seen = training_episodes(train, tasks, a.diagnose_episodes)
     kw = {"embodiment": EMBODIMENT, "view": CAMERA_KEY.format(data_cfg.camera), "horizon": data_cfg.chunk_steps,
           "stride": data_cfg.keyframe_stride_steps, "use_images": data_cfg.use_images}  # fmt: skip
-    out = {}
+    out, tails = {}, {}
+
+    def measure(name: str, policy: Any) -> None:
+        unseen = open_loop_errors(policy, eps, **kw)
+        out[name] = {t: float(np.mean(e)) for t, e in unseen.items()}
+        out[f"{name} (train)"] = {t: float(np.mean(e)) for t, e in open_loop_errors(policy, seen, **kw).items()}
+        tails[name] = error_tails(unseen)
+
     for c in cells:
         if c.steps:
             run = c.run_name or f"{c.tokenizer}_seed{c.seed}"  # cells cached before run_name was recorded
             ckpt = work / "runs" / run / "checkpoints" / f"{c.steps[-1]:06d}"
-            policy = Policy.from_pretrained(ckpt, device=a.device)
-            out[f"{c.tokenizer} s{c.seed}"] = open_loop_mae(policy, eps, **kw)
-            out[f"{c.tokenizer} s{c.seed} (train)"] = open_loop_mae(policy, seen, **kw)
+            measure(f"{c.tokenizer} s{c.seed}", Policy.from_pretrained(ckpt, device=a.device))
     if bc is not None:
-        out["MLP BC"] = open_loop_mae(bc, eps, **kw)
-        out["MLP BC (train)"] = open_loop_mae(bc, seen, **kw)
+        measure("MLP BC", bc)
     out["constant (median action)"] = constant_mae(np.concatenate([e.actions for e in train]), eps,
                                                    horizon=kw["horizon"], stride=kw["stride"])  # fmt: skip
-    return out
+    return out, tails
 
 
 def _mae_table(mae: dict[str, dict[str, float]], tasks: list[str]) -> str:
@@ -127,6 +132,17 @@ def _mae_table(mae: dict[str, dict[str, float]], tasks: list[str]) -> str:
             "action units, lower is better:", "",
             "| policy | " + " | ".join(tasks) + " |", "|" + "---|" * (len(tasks) + 1)]  # fmt: skip
     rows += [f"| {name} | " + " | ".join(f"{m[t]:.3f}" for t in tasks) + " |" for name, m in mae.items()]
+    return "\n".join(rows)
+
+
+def _tails_table(tails: dict[str, dict[str, dict[str, float]]], tasks: list[str]) -> str:
+    from benchmarks.closed_loop.diagnose import GROSS_ERROR
+
+    rows = ["", "", f"Tails of the unseen chunk errors: 90th / 99th percentile, share of chunks with error > {GROSS_ERROR}"
+            " (one such chunk can end a rollout):", "",
+            "| policy | " + " | ".join(tasks) + " |", "|" + "---|" * (len(tasks) + 1)]  # fmt: skip
+    rows += [f"| {name} | " + " | ".join(f"{m[t]['p90']:.3f} / {m[t]['p99']:.3f} / {m[t]['gross']:.3f}" for t in tasks)
+             + " |" for name, m in tails.items()]  # fmt: skip
     return "\n".join(rows)
 
 
@@ -199,9 +215,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                               use_images=data_cfg.use_images, epochs=2 if a.quick else 60)  # fmt: skip
             report = evaluate_closed_loop(policy, loop_cfg, embodiment=EMBODIMENT, progress=False, pool=pool)
             bc = {t: r.success_rate for t, r in report.tasks.items()}
-        open_loop = None
+        open_loop, tails = None, None
         if a.diagnose_episodes:
-            open_loop = _diagnose(a, cells, work, data_cfg, policy if bc is not None else None, tasks)
+            open_loop, tails = _diagnose(a, cells, work, data_cfg, policy if bc is not None else None, tasks)
     pool.close()
     result = {
         **info.metadata(),
@@ -213,9 +229,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "cells": [dataclasses.asdict(c) for c in cells],
         "bc": bc,
         "open_loop_mae": open_loop,
+        "open_loop_tails": tails,
         "seconds": round(time.perf_counter() - t0, 1),
     }
-    table = _table(cells, bc, tasks) + (_mae_table(open_loop, tasks) if open_loop else "")
+    table = _table(cells, bc, tasks) + (_mae_table(open_loop, tasks) + _tails_table(tails, tasks) if open_loop else "")
     write_results(out, name, result, table)
     _plot(cells, tasks, out / f"{name}_success.png")
     print(table)

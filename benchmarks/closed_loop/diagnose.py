@@ -51,10 +51,30 @@ def training_episodes(episodes: list[Any], tasks: list[str], per_task: int) -> l
     return out
 
 
+#: A chunk whose mean absolute error exceeds this (action units, in [-1, 1]) goes the wrong way or flips the
+#: gripper: a gross error, which one chunk of a rollout is enough to turn into a failure.
+GROSS_ERROR = 0.2
+
+
 def open_loop_mae(policy: Any, episodes: list[dict[str, Any]], *, embodiment: str, view: str, horizon: int,
                   stride: int, use_images: bool) -> dict[str, float]:  # fmt: skip
     """Per task, the mean absolute error of the predicted chunk against the expert's next ``horizon`` actions at
     every ``stride``-th step (what the policy would do there, with the expert's observation)."""
+    errors = open_loop_errors(policy, episodes, embodiment=embodiment, view=view, horizon=horizon, stride=stride,
+                              use_images=use_images)  # fmt: skip
+    return {t: float(np.mean(v)) for t, v in errors.items()}
+
+
+def error_tails(errors: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Per task, the 90th / 99th percentile of the chunk errors and the share of gross ones (> ``GROSS_ERROR``):
+    a mean hides whether a policy is a little off everywhere or badly off now and then."""
+    return {t: {"p90": float(np.percentile(e, 90)), "p99": float(np.percentile(e, 99)),
+                "gross": float(np.mean(e > GROSS_ERROR))} for t, e in errors.items()}  # fmt: skip
+
+
+def open_loop_errors(policy: Any, episodes: list[dict[str, Any]], *, embodiment: str, view: str, horizon: int,
+                     stride: int, use_images: bool) -> dict[str, np.ndarray]:  # fmt: skip
+    """Per task, every chunk's mean absolute error (the samples :func:`open_loop_mae` averages)."""
     per_task: dict[str, list[float]] = {}
     for ep in episodes:
         starts = list(range(0, len(ep["actions"]) - horizon + 1, stride))
@@ -64,7 +84,7 @@ def open_loop_mae(policy: Any, episodes: list[dict[str, Any]], *, embodiment: st
         err = [np.abs(np.asarray(o.actions[:horizon]) - ep["actions"][t : t + horizon]).mean()
                for o, t in zip(outs, starts)]  # fmt: skip
         per_task.setdefault(ep["task"], []).extend(err)
-    return {t: float(np.mean(v)) for t, v in per_task.items()}
+    return {t: np.asarray(v) for t, v in per_task.items()}
 
 
 def constant_mae(train_actions: np.ndarray, episodes: list[dict[str, Any]], *, horizon: int,

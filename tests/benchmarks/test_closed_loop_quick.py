@@ -33,6 +33,11 @@ def test_quick_benchmark_writes_results_and_logs_success(tmp_path):
     assert set(mae) == {"omnisat s0", "fast s0", "MLP BC", "constant (median action)", "omnisat s0 (train)",
                         "fast s0 (train)", "MLP BC (train)"}  # fmt: skip
     assert all(0.0 <= m["reach-v3"] < 2.0 for m in mae.values())
+    tails = result["open_loop_tails"]
+    assert set(tails) == {"omnisat s0", "fast s0", "MLP BC"}
+    for t in tails.values():
+        assert 0.0 <= t["reach-v3"]["p90"] <= t["reach-v3"]["p99"] < 2.0 and 0.0 <= t["reach-v3"]["gross"] <= 1.0
+    assert "share of chunks with error > 0.2" in (out / "closed_loop_quick.md").read_text()
     # The hook logged the closed-loop metrics and the video into the run's metrics (the dashboard path).
     run = tmp_path / "w" / "runs" / cells["omnisat"]["run_name"]
     assert cells["omnisat"]["run_name"].startswith("omnisat_seed0_2_every2_")  # the cell key names the run
@@ -65,3 +70,16 @@ def test_cli_records_demos_as_a_lerobot_dataset(tmp_path, capsys):
     assert ep.instruction == "reach the red goal position" and ep.frames.shape[1:] == (1, 64, 64, 3)
     assert ep.state.shape == (len(ep), 10) and ep.fps == 80.0
     assert cli(["sim", "demos", "--tasks", "reach-v9", "--episodes", "1", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_error_tails_show_what_a_mean_hides():
+    import numpy as np
+
+    from benchmarks.closed_loop.diagnose import error_tails
+
+    # Two policies with the same mean chunk error: one a little off everywhere, one right but badly off 1 in 10.
+    even, rare = np.full(100, 0.05), np.r_[np.zeros(90), np.full(10, 0.5)]
+    assert even.mean() == pytest.approx(rare.mean())
+    tails = error_tails({"even": even, "rare": rare})
+    assert tails["even"] == {"p90": pytest.approx(0.05), "p99": pytest.approx(0.05), "gross": 0.0}
+    assert tails["rare"]["gross"] == pytest.approx(0.1) and tails["rare"]["p99"] == pytest.approx(0.5)
