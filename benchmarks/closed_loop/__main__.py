@@ -43,8 +43,9 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--state-bins", type=int, default=SimDataConfig.state_bins, help="bins per state dimension")
     p.add_argument("--state-digits", action="store_true",
                    help="the state as digits (~4 tokens per dimension, pi0-FAST's way) instead of one state token each")
-    p.add_argument("--state-jitter", type=int, default=0,
-                   help="move each training state token up to this many bins (data.state_jitter; 0: off)")
+    p.add_argument("--state-jitter", type=int, default=None,
+                   help="move each training state token up to this many bins (data.state_jitter; 0: off; "
+                        "default: the recipe's, 0 without state tokens)")
     p.add_argument("--recipe", default="metaworld_cpu", help="training recipe (metaworld_gpu on one GPU)")
     p.add_argument("--device", default="cpu", help="where the closed-loop policy runs (cuda with metaworld_gpu)")
     p.add_argument("--no-bc", action="store_true", help="skip the MLP behaviour-cloning baseline")
@@ -172,8 +173,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from omnisat_train.sim.closed_loop import ClosedLoopConfig, EnvPool, evaluate_closed_loop
     from omnisat_train.sim.demos import CAMERA_KEY, EMBODIMENT
     from omnisat_train.sim.pipeline import build_sim_data, embodiment_spec
+    from omnisat_train.training.registry import get_config
 
     a = _args(argv)
+    if a.state_jitter is None:  # state digits (or no state) have no bins to move
+        a.state_jitter = 0 if a.state_digits or not a.state_bins else get_config(a.recipe).data.state_jitter
     info = RunInfo.start()
     tasks = a.tasks.split(",")
     if a.quick:

@@ -33,8 +33,9 @@ class CellResult:
 
 
 def recipe(artifacts: Any, *, tokenizer: str, seed: int, steps: int, every: int, run_root: Path, quick: bool,
-           name: str = "metaworld_cpu", run_name: str | None = None, state_jitter: int = 0):  # fmt: skip
-    """Recipe ``name`` pointed at ``artifacts`` (a :class:`~omnisat_train.sim.pipeline.SimArtifacts`)."""
+           name: str = "metaworld_cpu", run_name: str | None = None, state_jitter: int | None = None):  # fmt: skip
+    """Recipe ``name`` pointed at ``artifacts`` (a :class:`~omnisat_train.sim.pipeline.SimArtifacts`);
+    ``state_jitter`` None keeps the recipe's."""
     from omnisat_train.training.registry import get_config
 
     base = get_config(name)
@@ -46,7 +47,7 @@ def recipe(artifacts: Any, *, tokenizer: str, seed: int, steps: int, every: int,
         model=dataclasses.replace(model, tokenizer_path=str(artifacts.text_tokenizer)),
         action_tokenizer=dataclasses.replace(base.action_tokenizer, path=str(artifacts.action_tokenizer)),
         data=dataclasses.replace(base.data, shard_dir=str(artifacts.shard_dir), mixture=str(artifacts.mixture),
-                                 state_jitter=state_jitter),
+                                 state_jitter=base.data.state_jitter if state_jitter is None else state_jitter),
         train=dataclasses.replace(base.train, max_steps=steps, seed=seed, warmup_steps=min(base.train.warmup_steps,
                                                                                            max(1, steps // 10))),
         checkpoint=dataclasses.replace(base.checkpoint, every_steps=every, keep_last=100),
@@ -57,7 +58,7 @@ def recipe(artifacts: Any, *, tokenizer: str, seed: int, steps: int, every: int,
 
 def run_cell(artifacts: Any, loop_cfg: Any, *, tokenizer: str, seed: int, steps: int, every: int, run_root: Path,
              quick: bool, video_dir: Path | None, recipe_name: str = "metaworld_cpu", device: str = "cpu",
-             pool: Any = None, run_name: str | None = None, state_jitter: int = 0) -> CellResult:  # fmt: skip
+             pool: Any = None, run_name: str | None = None, state_jitter: int | None = None) -> CellResult:  # fmt: skip
     """Train one run; every checkpoint is evaluated in closed loop by the trainer's ``on_checkpoint`` hook (the
     dashboard path), so ``eval/success/<task>`` is in the run's metrics too."""
     from omnisat_train.sim.closed_loop import checkpoint_hook

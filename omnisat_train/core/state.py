@@ -214,7 +214,7 @@ class StateJitter:
         lookup = _held_state_tokens(text_tokenizer)
         if lookup is None:
             raise ValueError("state jitter needs state tokens (<|state 0000|> ..) in the text tokenizer; it holds "
-                             "none (a state written as digits cannot be jittered)")  # fmt: skip
+                             "none (a state written as digits cannot be jittered: set data.state_jitter 0)")  # fmt: skip
         return cls(lookup, max_shift)
 
     def __call__(self, input_ids: Any) -> Any:

@@ -103,8 +103,11 @@ _register(
             max_position_embeddings=1024,
             dtype="float32",
         ),
+        # state_jitter 6 (~6 mm of 256 bins): without it the decoder memorizes its demonstrations' states
+        # (docs/closed_loop.md: 0.56 / 0.16 / 0.18 success -> 0.78 / 0.92 / 0.76 with it, 400 demos per task).
         data=DataConfig(mixture="runs/metaworld/shards/omnisat/mixture.yaml",
-                        shard_dir="runs/metaworld/shards/omnisat", seq_len=1024, num_workers=0, max_frames=1),
+                        shard_dir="runs/metaworld/shards/omnisat", seq_len=1024, num_workers=0, max_frames=1,
+                        state_jitter=6),
         train=TrainConfig(lr=1e-3, global_batch_size=4, micro_batch_size=4, mixed_precision="no", max_steps=1500,
                           warmup_steps=50, seed=0),
         eval=EvalConfig(every_steps=0, holdout_episodes=4),
@@ -130,7 +133,8 @@ _register(
             attn_implementation="sdpa",
         ),
         data=DataConfig(mixture="runs/metaworld/shards/omnisat/mixture.yaml",
-                        shard_dir="runs/metaworld/shards/omnisat", seq_len=2048, num_workers=2, max_frames=1),
+                        shard_dir="runs/metaworld/shards/omnisat", seq_len=2048, num_workers=2, max_frames=1,
+                        state_jitter=6),
         train=TrainConfig(lr=5e-4, global_batch_size=32, micro_batch_size=32, mixed_precision="bf16",
                           max_steps=3000, warmup_steps=100, seed=0),
         eval=EvalConfig(every_steps=0, holdout_episodes=4),

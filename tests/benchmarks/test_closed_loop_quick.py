@@ -15,11 +15,13 @@ pytest.importorskip("metaworld")
 @pytest.mark.slow
 def test_quick_benchmark_writes_results_and_logs_success(tmp_path):
     from benchmarks.closed_loop.__main__ import main
+    from omnisat_train.training.registry import get_config
 
     out = tmp_path / "results"
     result = main(["--quick", "--tokenizers", "omnisat,fast", "--tasks", "reach-v3", "--work", str(tmp_path / "w"),
-                   "--out", str(out), "--state-jitter", "2"])  # fmt: skip
-    assert result["state_jitter"] == 2  # the training inputs' state tokens moved (data.state_jitter), evaluation's not
+                   "--out", str(out)])  # fmt: skip
+    # The recipe's state jitter moved the training inputs' state tokens (evaluation reads the true state).
+    assert result["state_jitter"] == get_config("metaworld_cpu").data.state_jitter == 6
     assert (out / "closed_loop_quick.json").is_file() and (out / "closed_loop_quick.md").is_file()
     assert (out / "closed_loop_quick_success.png").stat().st_size > 1000
     cells = {c["tokenizer"]: c for c in result["cells"]}
