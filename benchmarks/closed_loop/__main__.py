@@ -176,8 +176,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from omnisat_train.training.registry import get_config
 
     a = _args(argv)
-    if a.state_jitter is None:  # state digits (or no state) have no bins to move
-        a.state_jitter = 0 if a.state_digits or not a.state_bins else get_config(a.recipe).data.state_jitter
     info = RunInfo.start()
     tasks = a.tasks.split(",")
     if a.quick:
@@ -187,6 +185,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out = Path(a.out)
     data_cfg = SimDataConfig(tasks=tuple(tasks), episodes_per_task=a.demos, use_images=not a.no_images,
                              state_bins=a.state_bins, state_tokens=not a.state_digits, vq_epochs=1 if a.quick else SimDataConfig.vq_epochs)  # fmt: skip
+    if a.state_jitter is None:  # state digits (or no state) have no bins to move
+        a.state_jitter = get_config(a.recipe).data.state_jitter if data_cfg.state_token_bins else 0
     loop_cfg = ClosedLoopConfig(tasks=tuple(tasks), episodes=a.eval_episodes, execute_steps=a.execute_steps,
                                 max_steps=40 if a.quick else ClosedLoopConfig.max_steps,
                                 videos_per_task=1 if a.quick else 2)  # fmt: skip

@@ -56,15 +56,6 @@ def training_episodes(episodes: list[Any], tasks: list[str], per_task: int) -> l
 GROSS_ERROR = 0.2
 
 
-def open_loop_mae(policy: Any, episodes: list[dict[str, Any]], *, embodiment: str, view: str, horizon: int,
-                  stride: int, use_images: bool) -> dict[str, float]:  # fmt: skip
-    """Per task, the mean absolute error of the predicted chunk against the expert's next ``horizon`` actions at
-    every ``stride``-th step (what the policy would do there, with the expert's observation)."""
-    errors = open_loop_errors(policy, episodes, embodiment=embodiment, view=view, horizon=horizon, stride=stride,
-                              use_images=use_images)  # fmt: skip
-    return {t: float(np.mean(v)) for t, v in errors.items()}
-
-
 def error_tails(errors: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
     """Per task, the 90th / 99th percentile of the chunk errors and the share of gross ones (> ``GROSS_ERROR``):
     a mean hides whether a policy is a little off everywhere or badly off now and then."""
@@ -74,7 +65,8 @@ def error_tails(errors: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
 
 def open_loop_errors(policy: Any, episodes: list[dict[str, Any]], *, embodiment: str, view: str, horizon: int,
                      stride: int, use_images: bool) -> dict[str, np.ndarray]:  # fmt: skip
-    """Per task, every chunk's mean absolute error (the samples :func:`open_loop_mae` averages)."""
+    """Per task, every chunk's mean absolute error against the expert's next ``horizon`` actions at every
+    ``stride``-th step (what the policy would do there, with the expert's observation)."""
     per_task: dict[str, list[float]] = {}
     for ep in episodes:
         starts = list(range(0, len(ep["actions"]) - horizon + 1, stride))

@@ -72,7 +72,7 @@ def build(args: argparse.Namespace) -> int:
            "--data.shard_dir", str(a.shard_dir), "--data.mixture", str(a.mixture),
            "--action_tokenizer.path", str(a.action_tokenizer), "--model.tokenizer_path", str(a.text_tokenizer),
            "--output_dir", str(args.out / "runs")]  # fmt: skip
-    if args.state_digits or not args.state_bins:
+    if not cfg.state_token_bins:
         cmd += ["--data.state_jitter", "0"]  # the recipe jitters state tokens; digits (or no state) have none
     print("next: " + shlex.join(cmd))
     print("then: " + shlex.join(["omnisat-train", "eval", str(args.out / "runs" / "metaworld_cpu"), "--mode", "sim",

@@ -62,6 +62,12 @@ class SimDataConfig:
     """Epochs of the VQ-VAE fit over the demo keyframes (None: ``fit_vqvae``'s measured default)."""
 
     @property
+    def state_token_bins(self) -> int:
+        """How many ``<|state NNNN|>`` tokens the text tokenizer holds: ``state_bins`` with state tokens, 0 with
+        digits or without a state (then there are no bins for ``data.state_jitter`` to move)."""
+        return self.state_bins if self.state_tokens else 0
+
+    @property
     def demo_tail_steps(self) -> int:
         """The demonstrations' steps after success: ``tail_steps``, or the chunk length when unset."""
         return self.chunk_steps if self.tail_steps is None else self.tail_steps
@@ -168,12 +174,12 @@ def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = 
     if not (text_dir / "tokenizer.json").is_file():
         texts = [*sorted({e.instruction for e in episodes if e.instruction}), " ".join(map(str, range(256)))]
         text = train_instruction_tokenizer(texts, vocab_size=384, codebook_size=codebook or 1)
-        if cfg.state_bins and cfg.state_tokens:
-            add_state_tokens(text, cfg.state_bins)
+        if cfg.state_token_bins:
+            add_state_tokens(text, cfg.state_token_bins)
         with atomic_directory(text_dir) as tmp:
             text.save_pretrained(tmp)
     text = PreTrainedTokenizerFast.from_pretrained(text_dir)
-    want = cfg.state_bins if cfg.state_tokens else 0
+    want = cfg.state_token_bins
     if state_token_count(text) != want:
         raise ValueError(f"{text_dir}: holds {state_token_count(text)} state tokens, this run asks for {want}; "
                          "use another work folder")  # fmt: skip
