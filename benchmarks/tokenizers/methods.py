@@ -88,7 +88,7 @@ def omnisat_grid(quick: bool, steps: int, T: int) -> list[tuple[str, Any]]:
         (f"OmniSAT N8 L4 K{k}", cfg(pos=k, bpe_vocab_size=2048 if k < 1024 else 4096))
         for k in (64, 128, 512, 1024)
     ]
-    grid += [(f"OmniSAT N8 L{lv} level_major", cfg(lv=lv, order="level_major")) for lv in (4, 8)]
+    grid += [(f"OmniSAT N8 L{lv} level_major", cfg(lv=lv, order="level_major", end_of_dof=False)) for lv in (4, 8)]
     grid += [("OmniSAT N8 L2 group_level", cfg(lv=2, symbol_map="group_level")),
              ("OmniSAT N8 L4 group_level v4096", cfg(symbol_map="group_level", bpe_vocab_size=4096)),
              ("OmniSAT N8 L4 v4096", cfg(bpe_vocab_size=4096))]  # fmt: skip

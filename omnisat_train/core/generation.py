@@ -40,7 +40,8 @@ class ActionPacketLogitsProcessor(LogitsProcessor):
         if grammar is not None and grammar.allowed.shape[1] > vocab.size:
             raise ValueError(f"grammar over {grammar.allowed.shape[1]} ids, the action vocab has {vocab.size}")
         self.grammar = grammar
-        self._grammar_t: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._grammar_t: torch.Tensor | None = None
+        self._state: tuple[torch.Tensor, torch.Tensor] | None = None  # (ids read so far, their positions)
 
     def __call__(self, input_ids: torch.LongTensor, scores: torch.FloatTensor) -> torch.FloatTensor:
         v = self.vocab
@@ -68,21 +69,40 @@ class ActionPacketLogitsProcessor(LogitsProcessor):
     def _grammar_allowed(self, input_ids: torch.Tensor, last_start: torch.Tensor, width: int) -> torch.Tensor:
         """``[B, width]``: per row, the ids that fit the packet's next stream position (end only once complete)."""
         v, g = self.vocab, self.grammar
-        if self._grammar_t is None or self._grammar_t[0].device != input_ids.device:
-            self._grammar_t = (
-                torch.as_tensor(g.token_lengths, device=input_ids.device),
-                torch.as_tensor(g.allowed, device=input_ids.device),
-            )
-        lengths, table = self._grammar_t
-        # Stream position = symbols of the action ids after the row's last <|action start|>.
-        pos = torch.arange(input_ids.shape[1], device=input_ids.device)
-        local = input_ids - v.first_id
-        in_packet = (pos[None] > last_start[:, None]) & (local >= 0) & (local < len(lengths))
-        p = torch.where(in_packet, lengths[local.clamp(0, len(lengths) - 1)], 0).sum(1).clamp(max=g.length)
+        if self._grammar_t is None or self._grammar_t.device != input_ids.device:
+            self._grammar_t = torch.as_tensor(g.next_position, device=input_ids.device)
+        table = self._grammar_t
+        p = self._positions(input_ids, last_start, table)
         allowed = torch.zeros(len(input_ids), width, dtype=torch.bool, device=input_ids.device)
-        allowed[:, v.first_id : v.first_id + table.shape[1]] = table[p]
-        allowed[:, v.action_end_id] = p == g.length
+        live = p >= 0
+        allowed[:, v.first_id : v.first_id + table.shape[1]] = (table[p.clamp(min=0)] >= 0) & live[:, None]
+        # A complete packet may only close; so may one that left the grammar (forced ids): its decode flags it.
+        allowed[:, v.action_end_id] = (p == g.length) | ~live
         return allowed
+
+    def _positions(self, input_ids: torch.Tensor, last_start: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        """``[B]`` stream position of each row's packet (-1: left the grammar), read token by token through the
+        grammar's automaton. Generation appends one id per call, so the last call's positions are advanced by the
+        new ids; any other input (a new prompt batch) is read from its earliest ``<|action start|>``."""
+        v = self.vocab
+        n = input_ids.shape[1]
+        prev = self._state
+        if prev is not None and prev[0].shape[0] == len(input_ids) and prev[0].shape[1] <= n and torch.equal(
+            prev[0], input_ids[:, : prev[0].shape[1]]
+        ):
+            col, p = prev[0].shape[1], prev[1]
+        else:
+            col = int(last_start.clamp(min=0).min())
+            p = torch.full((len(input_ids),), -1, dtype=torch.long, device=input_ids.device)
+        for c in range(col, n):
+            tok = input_ids[:, c]
+            local = tok - v.first_id
+            is_action = (local >= 0) & (local < table.shape[1])
+            step = table[p.clamp(min=0), local.clamp(0, table.shape[1] - 1)]
+            p = torch.where(is_action, torch.where(p >= 0, step, p), p)
+            p = torch.where(tok == v.action_start_id, torch.zeros_like(p), p)
+        self._state = (input_ids.clone(), p)
+        return p
 
 
 @dataclass

@@ -22,8 +22,9 @@ def _char_base(alphabet_size: int) -> int:
 
 
 def symbols_to_strings(symbols: np.ndarray, alphabet_size: int) -> list[str]:
-    """``[B, S]`` int symbols -> B strings of S characters (no Python loop over characters)."""
-    arr = np.ascontiguousarray(symbols.astype(np.uint32) + _char_base(alphabet_size))
+    """``[B, S]`` int symbols -> B strings of S characters (no Python loop over characters). A row may end early:
+    -1 after its last symbol (numpy drops the trailing NULs they become)."""
+    arr = np.ascontiguousarray(np.where(symbols >= 0, symbols + _char_base(alphabet_size), 0).astype(np.uint32))
     return arr.view(f"<U{arr.shape[1]}").ravel().tolist() if arr.shape[1] else [""] * len(arr)
 
 
@@ -100,7 +101,8 @@ class CodeBPE:
 
     # -- encode / decode ------------------------------------------------------------------------------------
     def encode(self, symbols: np.ndarray) -> list[list[int]]:
-        """``[B, S]`` symbols -> ids per row. Checks losslessness (total symbol count per row)."""
+        """``[B, S]`` symbols (a row may end early, -1 after its end) -> ids per row. Checks losslessness (total
+        symbol count per row)."""
         strings = symbols_to_strings(symbols, self.alphabet_size)
         encodings = self.tokenizer.encode_batch_fast(strings, add_special_tokens=False)
         ids = [e.ids for e in encodings]
@@ -110,11 +112,10 @@ class CodeBPE:
         flat = np.fromiter(chain.from_iterable(ids), dtype=np.int64, count=int(counts.sum()))
         row_of = np.repeat(np.arange(len(ids)), counts)
         lengths = np.bincount(row_of, weights=self.token_lengths[flat], minlength=len(ids))
-        if (lengths != symbols.shape[1]).any():
-            bad = int(np.argmax(lengths != symbols.shape[1]))
-            raise RuntimeError(
-                f"BPE encode lost symbols in row {bad}: {lengths[bad]:.0f} != {symbols.shape[1]}"
-            )
+        expected = (symbols >= 0).sum(1)
+        if (lengths != expected).any():
+            bad = int(np.argmax(lengths != expected))
+            raise RuntimeError(f"BPE encode lost symbols in row {bad}: {lengths[bad]:.0f} != {expected[bad]}")
         return ids
 
     def decode(self, ids: Sequence[Sequence[int]]) -> tuple[list[np.ndarray], np.ndarray]:

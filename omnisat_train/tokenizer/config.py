@@ -41,7 +41,7 @@ DEFAULT_EPOCHS = 2.0
 
 #: Fields added after format 1, with the value that reproduces the behaviour before they existed: left out of
 #: :meth:`OmniSATConfig.to_dict` (and the content hash) while they hold it, filled in when a saved file lacks them.
-LEGACY_FIELDS: dict[str, Any] = {}
+LEGACY_FIELDS: dict[str, Any] = {"end_of_dof": False}
 GROUP_LEGACY_FIELDS: dict[str, Any] = {"scalar_step": None, "klt_space": "control"}
 
 
@@ -136,6 +136,11 @@ class OmniSATConfig:
     order: Literal["dof_major", "level_major"] = "dof_major"
     """``dof_major``: every level of one DoF, then the next DoF (groups in order: the paper's [q_pos, q_rot,
     q_grip]); ``level_major``: level 1 of every DoF, then level 2, ... (a truncated stream decodes coarsely)."""
+    end_of_dof: bool = True
+    """End a DoF's trailing run of zero codes (the KLT's zero component, the variable-rate RVQ's zero code) with one
+    end-of-DoF symbol instead of spelling it out (``dof_major`` only). The same codes, decoded identically; the
+    BPE reads about half the symbols (robosuite, the default: 121 -> 64 per chunk), and its encode is
+    close to linear in symbols (docs/tokenizer.md). Files saved before it existed load with False."""
     symbol_map: Literal["group", "group_level"] = "group"
     """How codes map to BPE base symbols: one alphabet per group shared by its levels, or one per (group, level)."""
     bpe_vocab_size: int | None = 2048
@@ -209,6 +214,8 @@ class OmniSATConfig:
             object.__setattr__(self, "epochs", None)
         if self.order not in ("dof_major", "level_major"):
             raise ValueError(f"order must be 'dof_major' or 'level_major', got {self.order!r}")
+        if self.end_of_dof and self.order != "dof_major":
+            raise ValueError(f"end_of_dof needs order='dof_major' (got {self.order!r}); set end_of_dof=False")
         if self.symbol_map not in ("group", "group_level"):
             raise ValueError(f"symbol_map must be 'group' or 'group_level', got {self.symbol_map!r}")
         if self.encoder not in ("identity", "mlp"):
@@ -265,6 +272,7 @@ PRESETS: dict[str, OmniSATConfig] = {
         residual_tol=None,
         encoder="mlp",
         order="dof_major",
+        end_of_dof=False,
         bpe_vocab_size=2048,
     ),
     # Small and fast: tests, CPU smoke runs.

@@ -125,7 +125,7 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
         self.modules.eval()
         # Base-symbol alphabet: per group (shared by levels) or per (group, level).
         self._offsets, self.alphabet_size = symbol_offsets(self.group_names, config)
-        self._streams = {name: CodeStream(lay, config, self._offsets) for name, lay in layouts.items()}
+        self._streams = {name: CodeStream(lay, config, self._offsets, self.alphabet_size) for name, lay in layouts.items()}
         self.bpe = bpe
         self.fit_report = fit_report or {}
         self._hash: str | None = None
@@ -158,7 +158,9 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
             stream, bpe = self._streams[emb], self.bpe
             starts, lengths = bpe.token_starts, bpe.token_lengths
             symbols = [bpe.token_symbols[a : a + n] for a, n in zip(starts, lengths, strict=True)]
-            self._grammars[emb] = PacketGrammar.from_tokens(symbols, stream.lo, stream.hi)
+            self._grammars[emb] = PacketGrammar.from_tokens(
+                symbols, stream.lo, stream.hi, end_of_run=stream.eod, run_end=stream.run_end
+            )
         return self._grammars[emb]
 
     def layout(self, embodiment: str | None = None) -> ActionLayout:
@@ -300,7 +302,8 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
         return self._encode_codes(chunks, self._embodiment(embodiment), clip)[0]
 
     def codes_to_symbols(self, codes: np.ndarray, embodiment: str | None = None) -> np.ndarray:
-        return codes + self._streams[self._embodiment(embodiment)].lo[None]
+        """Stream-ordered codes -> the BPE's base symbols ``[B, S]`` (with ``end_of_dof``: -1 after a row's end)."""
+        return self._streams[self._embodiment(embodiment)].symbols(codes)
 
     def encode_report(self, chunks: ChunkInput, embodiment: str | None = None) -> EncodeReport:
         """Encode, clipping out-of-range values, and say which chunks were clipped (benchmarks, audits)."""

@@ -6,6 +6,10 @@ level 1, ...). Position ``s`` holds a group-local code ``c`` as the base symbol 
 group one symbol range shared by its levels (``symbol_map="group"``) or one range per (group, level)
 (``"group_level"``), groups in the tokenizer's group order. Groups with the same name share codebooks and symbols
 across embodiments, so one token space serves them all.
+
+With ``config.end_of_dof`` (DoF-major only) the symbols the BPE reads are shorter than the stream: a DoF whose codes
+end in a run of its group's zero code (:func:`zero_code`) writes one end-of-DoF symbol (the last of the alphabet)
+instead of the run. ``CodeStream.symbols`` makes that form, ``CodeStream.to_codes`` reads both back.
 """
 
 from __future__ import annotations
@@ -18,8 +22,23 @@ from .config import OmniSATConfig
 from .layout import ActionLayout
 
 
+def zero_code(group: str, config: OmniSATConfig) -> int | None:
+    """The code that adds nothing to a DoF: the KLT's zero component (``codebook_size // 2``), or the variable-rate
+    RVQ's pinned zero codeword (code 0, with ``residual_tol``); None where a group has none."""
+    g = config.group(group)
+    if g.scalar_step is not None:
+        return g.codebook_size // 2
+    return 0 if config.residual_tol is not None else None
+
+
+def ends_early(group: str, config: OmniSATConfig) -> bool:
+    """Whether the group's DoFs may end with an end-of-DoF symbol: ``end_of_dof``, a zero code, more than one."""
+    return config.end_of_dof and zero_code(group, config) is not None and config.group(group).num_levels > 1
+
+
 def symbol_offsets(groups: Sequence[str], config: OmniSATConfig) -> tuple[dict[tuple[str, int], int], int]:
-    """``({(group, level): first symbol of its range}, alphabet size)`` for ``groups`` in this order.
+    """``({(group, level): first symbol of its range}, alphabet size)`` for ``groups`` in this order; with
+    a group that :func:`ends_early` the alphabet ends with the end-of-DoF symbol (``alphabet size - 1``).
 
     Groups with the scalar (KLT) quantizer and the same number of symbols share one range: their symbols are
     integers (a multiple of the step), the same integer meaning the same thing in each, so position and rotation
@@ -42,14 +61,14 @@ def symbol_offsets(groups: Sequence[str], config: OmniSATConfig) -> tuple[dict[t
                 off += size
         if config.symbol_map == "group":
             off += size
-    return offsets, off
+    return offsets, off + int(any(ends_early(g, config) for g in groups))
 
 
 class CodeStream:
     """Where every base symbol of one embodiment's code stream comes from: (group, DoF, level) and its range."""
 
     def __init__(
-        self, layout: ActionLayout, config: OmniSATConfig, offsets: dict[tuple[str, int], int]
+        self, layout: ActionLayout, config: OmniSATConfig, offsets: dict[tuple[str, int], int], alphabet_size: int
     ) -> None:
         entries = []  # (group, position of the DoF within the group, level)
         for g, dims in layout.groups.items():
@@ -70,6 +89,64 @@ class CodeStream:
                 if gg == g:
                     m[j, lvl] = pos
             self.index[g] = m
+        # DoFs that may end early (end_of_dof): (first position, codes, zero symbol), in stream order. A DoF of one
+        # code cannot get shorter.
+        self.eod = alphabet_size - 1 if any(ends_early(g, config) for g in layout.groups) else None
+        self.runs: list[tuple[int, int, int | None]] = []
+        for g, dims in layout.groups.items():
+            z, n = zero_code(g, config), config.group(g).num_levels
+            for j in range(len(dims)):
+                start = int(self.index[g][j, 0])
+                self.runs.append((start, n, int(self.lo[start] + z) if ends_early(g, config) else None))
+        # DoF-major: the runs tile the stream in order, which the end-of-DoF reader relies on.
+        assert self.eod is None or [s for s, _, _ in self.runs] == list(np.cumsum([0] + [n for _, n, _ in self.runs])[:-1])
+        self.run_end = np.full(self.length, -1, dtype=np.int64)  # for the grammar: where an end-of-DoF jumps to
+        for start, n, zero in self.runs:
+            if zero is not None:
+                self.run_end[start : start + n] = start + n
+
+    def symbols(self, codes: np.ndarray) -> np.ndarray:
+        """Stream-ordered codes ``[B, S]`` -> the base symbols the BPE reads, ``[B, S]``: the stream's symbols, or
+        with ``end_of_dof`` each row's symbols first and -1 after its end."""
+        sym = codes + self.lo[None]
+        if self.eod is None:
+            return sym
+        keep = np.ones(sym.shape, dtype=bool)
+        for start, n, zero in self.runs:
+            if zero is None:
+                continue
+            nonzero = sym[:, start : start + n] != zero
+            # Codes up to the last non-zero one stay; the zero run after it becomes one end-of-DoF symbol.
+            kept = np.where(nonzero.any(1), n - nonzero[:, ::-1].argmax(1), 0)
+            keep[:, start : start + n] = np.arange(n)[None] <= kept[:, None]
+            short = np.flatnonzero(kept < n)
+            sym[short, start + kept[short]] = self.eod
+        out = np.full(sym.shape, -1, dtype=np.int64)
+        rows, _ = np.nonzero(keep)
+        out[rows, np.cumsum(keep, axis=1)[keep] - 1] = sym[keep]  # each row's kept symbols moved to its front
+        return out
+
+    def _spelled_out(self, flat: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Read ``end_of_dof`` symbols back to the stream: ``[B, S]`` symbols (-1 where a row ran out) and the
+        symbols each row used (the rest are extra). An end-of-DoF symbol where no DoF may end early stays in place
+        (a code of the wrong group)."""
+        starts = np.cumsum(lengths) - lengths
+        padded = np.append(flat, -1)  # index len(flat): "past the row's end"
+        out = np.empty((len(lengths), self.length), dtype=np.int64)
+        ptr = np.zeros(len(lengths), dtype=np.int64)  # where the DoF starts in each row
+        for start, n, zero in self.runs:  # one DoF at a time (DoF-major: the runs tile the stream), every row at once
+            j = np.arange(n)[None]
+            at = ptr[:, None] + j
+            win = padded[np.where(at < lengths[:, None], starts[:, None] + at, len(flat))]
+            if zero is None:
+                out[:, start : start + n] = win
+                ptr += n
+                continue
+            is_end = win == self.eod
+            e = np.where(is_end.any(1), is_end.argmax(1), n)  # codes before the end-of-DoF symbol
+            out[:, start : start + n] = np.where(j < e[:, None], win, zero)
+            ptr += np.minimum(e + 1, n)
+        return out, np.minimum(ptr, lengths)
 
     def to_codes(
         self, flat: np.ndarray, lengths: np.ndarray, n_bad: np.ndarray
@@ -81,31 +158,30 @@ class CodeStream:
         position's range becomes -1, an extra one is dropped, a missing one stays -1; each is named in the chunk's
         repair note.
         """
-        starts = np.cumsum(lengths) - lengths
-        codes = np.full((len(lengths), self.length), -1, dtype=np.int64)
+        if self.eod is not None:
+            sym, used = self._spelled_out(flat, lengths)
+        elif (lengths == self.length).all():  # the common case: every row complete
+            sym, used = flat.reshape(len(lengths), self.length), lengths
+        else:
+            used = np.minimum(lengths, self.length)
+            col = np.arange(self.length)[None]
+            at = np.where(col < used[:, None], (np.cumsum(lengths) - lengths)[:, None] + col, len(flat))
+            sym = np.append(flat, -1)[at]
+        in_range = (sym >= self.lo) & (sym < self.hi)
+        codes = np.where(in_range, sym - self.lo, -1)
+        missing = (sym < 0).sum(1)
+        wrong = (~in_range).sum(1) - missing
+        extra = lengths - used
         repairs = [""] * len(lengths)
-        ok_len = (lengths == self.length) & (n_bad == 0)
-        if ok_len.any():  # fast path: well-formed lengths, check every symbol's range at once
-            rows = np.flatnonzero(ok_len)
-            sym = flat[starts[rows, None] + np.arange(self.length)[None]]
-            in_range = (sym >= self.lo) & (sym < self.hi)
-            codes[rows] = np.where(in_range, sym - self.lo, -1)
-            n_wrong = (~in_range).sum(1)
-            for i, n in zip(rows[n_wrong > 0], n_wrong[n_wrong > 0], strict=True):
-                repairs[i] = f"{int(n)} codes of the wrong group/level dropped"
-        for i in np.flatnonzero(~ok_len):
+        for i in np.flatnonzero((n_bad > 0) | (extra > 0) | (missing > 0) | (wrong > 0)):
             notes = []
             if n_bad[i]:
                 notes.append(f"{int(n_bad[i])} out-of-range ids dropped")
-            sym = flat[starts[i] : starts[i] + min(lengths[i], self.length)]
-            if lengths[i] > self.length:
-                notes.append(f"{lengths[i] - self.length} extra codes dropped")
-            elif lengths[i] < self.length:
-                notes.append(f"{self.length - lengths[i]} of {self.length} codes missing, decoded coarse")
-            lo, hi = self.lo[: len(sym)], self.hi[: len(sym)]
-            in_range = (sym >= lo) & (sym < hi)
-            if not in_range.all():
-                notes.append(f"{int((~in_range).sum())} codes of the wrong group/level dropped")
-            codes[i, : len(sym)] = np.where(in_range, sym - lo, -1)
-            repairs[i] = "; ".join(notes) or "repaired"
+            if extra[i]:
+                notes.append(f"{int(extra[i])} extra codes dropped")
+            if missing[i]:
+                notes.append(f"{int(missing[i])} of {self.length} codes missing, decoded coarse")
+            if wrong[i]:
+                notes.append(f"{int(wrong[i])} codes of the wrong group/level dropped")
+            repairs[i] = "; ".join(notes)
         return codes, repairs

@@ -127,7 +127,7 @@ def test_processor_follows_the_grammar(vocab, action_tokenizer):
     first = int(np.flatnonzero(g.allowed[0])[0])
     ids = torch.tensor([[5, vocab.action_start_id, vocab.first_id + first]])
     out = proc(ids, torch.zeros(1, vocab.vocab_size))
-    p = int(g.token_lengths[first])
+    p = int(g.next_position[0, first])
     ok = torch.zeros(vocab.vocab_size, dtype=torch.bool)
     ok[vocab.first_id : vocab.first_id + g.allowed.shape[1]] = torch.from_numpy(g.allowed[p])
     assert torch.equal(~torch.isinf(out[0]), ok)  # exactly the ids that fit position p; no end yet

@@ -124,7 +124,7 @@ def test_klt_grammar_allows_only_valid_packets(klt_tok, panda_chunks):
         while pos < g.length:
             tok = int(rng.choice(np.flatnonzero(g.allowed[pos])))
             ids.append(tok)
-            pos += int(g.token_lengths[tok])
+            pos = int(g.next_position[pos, tok])
         assert g.check(ids)
         klt_tok.decode([ids], 30, "panda")  # strict: raises on any malformed packet
 

@@ -136,7 +136,7 @@ def test_strict_and_relaxed_decode_of_corrupted_sequences(panda_tok, panda_chunk
 
 
 def test_level_major_truncation_decodes_coarse(panda_episodes, panda_chunks):
-    cfg = dataclasses.replace(preset("tiny"), order="level_major", bpe_vocab_size=None)
+    cfg = dataclasses.replace(preset("tiny"), order="level_major", end_of_dof=False, bpe_vocab_size=None)
     tok = OmniSATTokenizer.fit(
         panda_episodes, ActionLayout.single_arm(7), cfg, embodiment="panda", progress=False
     )

@@ -87,7 +87,7 @@ def test_packet_grammar_accepts_real_packets_and_only_strict_decodable_ones(cls,
         while p < g.length:
             v = int(rng.choice(np.flatnonzero(g.allowed[p])))
             seq.append(v)
-            p += int(g.token_lengths[v])
+            p = int(g.next_position[p, v])
         assert g.check(seq)
         tok.decode([seq], 10, "hand", strict=True)  # raises on a malformed packet
     with pytest.raises(ValueError, match="needs the horizon"):
