@@ -130,8 +130,11 @@ def klt_grid(steps: int, T: int) -> list[tuple[str, Any]]:
 
 def klt_traj_grid(steps: int, T: int) -> list[tuple[str, Any]]:
     """The default's family: the KLT orthonormal in the decoded trajectory's space, 512 symbols, at N20 and N30."""
-    return [(f"OmniSAT klt-traj N{n} s{st:g}", klt_cfg(n, st, T, steps, symbols=512, space="trajectory"))
+    grid = [(f"OmniSAT klt-traj N{n} s{st:g}", klt_cfg(n, st, T, steps, symbols=512, space="trajectory"))
             for n in (20, 30) for st in KLT_STEPS]  # fmt: skip
+    # The fine end with twice the symbols: at 512 the finest steps clip the largest components (round 4).
+    return grid + [(f"OmniSAT klt-traj N30 s{st:g} K1024", klt_cfg(30, st, T, steps, symbols=1024, space="trajectory"))
+                   for st in (0.01, 0.02, 0.035)]  # fmt: skip
 
 
 def _omnisat_fit_settings(steps: int) -> dict[str, Any]:
