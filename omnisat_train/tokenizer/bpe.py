@@ -134,13 +134,18 @@ class CodeBPE:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`decode_flat` of ids already flattened (``[N]`` int64) with ``counts[i]`` ids in row i."""
         bad = (flat < 0) | (flat >= self.vocab_size)
-        row_of = np.repeat(np.arange(len(counts)), counts)
-        n_bad = np.bincount(row_of[bad], minlength=len(counts))
-        flat, row_of = flat[~bad], row_of[~bad]
+        n_bad = np.zeros(len(counts), dtype=np.int64)
+        if bad.any():
+            row_of = np.repeat(np.arange(len(counts)), counts)
+            n_bad = np.bincount(row_of[bad], minlength=len(counts))
+            flat = flat[~bad]
+            counts = counts - n_bad
         sym_len = self.token_lengths[flat]
         # Ragged gather: output position j of token n reads token_symbols[token_starts[flat[n]] + j].
-        out_start = np.cumsum(sym_len) - sym_len
-        gather = np.arange(int(sym_len.sum())) + np.repeat(self.token_starts[flat] - out_start, sym_len)
+        ends = np.cumsum(sym_len)
+        out_start = ends - sym_len
+        gather = np.arange(int(ends[-1]) if len(ends) else 0) + np.repeat(self.token_starts[flat] - out_start, sym_len)
         symbols = self.token_symbols[gather]
-        per_row = np.bincount(row_of, weights=sym_len, minlength=len(counts)).astype(np.int64)
+        row_ends = np.concatenate([[0], ends])[np.cumsum(counts)]  # symbols up to each row's last token
+        per_row = np.diff(row_ends, prepend=0)
         return symbols, per_row, n_bad

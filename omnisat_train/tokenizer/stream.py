@@ -100,6 +100,11 @@ class CodeStream:
                 self.runs.append((start, n, int(self.lo[start] + z) if ends_early(g, config) else None))
         # DoF-major: the runs tile the stream in order, which the end-of-DoF reader relies on.
         assert self.eod is None or [s for s, _, _ in self.runs] == list(np.cumsum([0] + [n for _, n, _ in self.runs])[:-1])
+        # Per stream position: its DoF (run), its place in the DoF, the DoF's zero symbol (-1: none).
+        self._run_len = np.array([n for _, n, _ in self.runs])
+        self._run_j = np.concatenate([np.arange(n) for _, n, _ in self.runs])[None]
+        zero = np.concatenate([np.full(n, -1 if z is None else z) for _, n, z in self.runs])
+        self._zero_symbols, self._zero_slot = np.unique(zero, return_inverse=True)
         self.run_end = np.full(self.length, -1, dtype=np.int64)  # for the grammar: where an end-of-DoF jumps to
         for start, n, zero in self.runs:
             if zero is not None:
@@ -130,23 +135,30 @@ class CodeStream:
         """Read ``end_of_dof`` symbols back to the stream: ``[B, S]`` symbols (-1 where a row ran out) and the
         symbols each row used (the rest are extra). An end-of-DoF symbol where no DoF may end early stays in place
         (a code of the wrong group)."""
+        b = len(lengths)
         starts = np.cumsum(lengths) - lengths
-        padded = np.append(flat, -1)  # index len(flat): "past the row's end"
-        out = np.empty((len(lengths), self.length), dtype=np.int64)
-        ptr = np.zeros(len(lengths), dtype=np.int64)  # where the DoF starts in each row
-        for start, n, zero in self.runs:  # one DoF at a time (DoF-major: the runs tile the stream), every row at once
-            j = np.arange(n)[None]
-            at = ptr[:, None] + j
-            win = padded[np.where(at < lengths[:, None], starts[:, None] + at, len(flat))]
-            if zero is None:
-                out[:, start : start + n] = win
-                ptr += n
-                continue
-            is_end = win == self.eod
-            e = np.where(is_end.any(1), is_end.argmax(1), n)  # codes before the end-of-DoF symbol
-            out[:, start : start + n] = np.where(j < e[:, None], win, zero)
-            ptr += np.minimum(e + 1, n)
-        return out, np.minimum(ptr, lengths)
+        ends = starts + lengths
+        eods = np.append(np.flatnonzero(flat == self.eod), len(flat))  # a sentinel past every row
+        # Where each DoF starts in `flat` and how many of its codes are spelled out: one DoF at a time (DoF-major:
+        # the runs tile the stream in order), every row at once, O(rows) per DoF; then one gather for everything.
+        run_at = np.empty((b, len(self.runs)), dtype=np.int64)
+        run_spelled = np.empty_like(run_at)
+        at = starts
+        for r, (_, n, zero) in enumerate(self.runs):
+            e = np.full(b, n, dtype=np.int64)
+            if zero is not None:
+                k = eods[np.searchsorted(eods, at).clip(max=len(eods) - 1)]  # the row's next end-of-DoF symbol
+                e = np.where(k < ends, np.minimum(k - at, n), n)
+            run_at[:, r], run_spelled[:, r] = at, e
+            at = at + np.where(e < n, e + 1, n)
+        src = np.repeat(run_at, self._run_len, axis=1) + self._run_j  # [B, S]: each code's symbol's place in `flat`
+        spelled = self._run_j < np.repeat(run_spelled, self._run_len, axis=1)
+        if (at > ends).any():  # a row ran out: what it lacks is missing (-1)
+            src = np.where(spelled & (src < ends[:, None]), src, len(flat))
+        # After an end-of-DoF symbol: the DoF's zero code, read from past the end of `flat` (-1 there: no zero).
+        table = np.concatenate([flat, [-1], self._zero_symbols])
+        out = table[np.where(spelled, src, len(flat) + 1 + self._zero_slot)]
+        return out, np.minimum(at - starts, lengths)
 
     def to_codes(
         self, flat: np.ndarray, lengths: np.ndarray, n_bad: np.ndarray
