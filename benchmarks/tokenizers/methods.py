@@ -88,7 +88,7 @@ def omnisat_grid(quick: bool, steps: int, T: int) -> list[tuple[str, Any]]:
         (f"OmniSAT N8 L4 K{k}", cfg(pos=k, bpe_vocab_size=2048 if k < 1024 else 4096))
         for k in (64, 128, 512, 1024)
     ]
-    grid += [(f"OmniSAT N8 L{lv} level_major", cfg(lv=lv, order="level_major")) for lv in (4, 8)]
+    grid += [(f"OmniSAT N8 L{lv} level_major", cfg(lv=lv, order="level_major", end_of_dof=False)) for lv in (4, 8)]
     grid += [("OmniSAT N8 L2 group_level", cfg(lv=2, symbol_map="group_level")),
              ("OmniSAT N8 L4 group_level v4096", cfg(symbol_map="group_level", bpe_vocab_size=4096)),
              ("OmniSAT N8 L4 v4096", cfg(bpe_vocab_size=4096))]  # fmt: skip
@@ -130,8 +130,11 @@ def klt_grid(steps: int, T: int) -> list[tuple[str, Any]]:
 
 def klt_traj_grid(steps: int, T: int) -> list[tuple[str, Any]]:
     """The default's family: the KLT orthonormal in the decoded trajectory's space, 512 symbols, at N20 and N30."""
-    return [(f"OmniSAT klt-traj N{n} s{st:g}", klt_cfg(n, st, T, steps, symbols=512, space="trajectory"))
+    grid = [(f"OmniSAT klt-traj N{n} s{st:g}", klt_cfg(n, st, T, steps, symbols=512, space="trajectory"))
             for n in (20, 30) for st in KLT_STEPS]  # fmt: skip
+    # The fine end with twice the symbols: at 512 the finest steps clip the largest components (round 4).
+    return grid + [(f"OmniSAT klt-traj N30 s{st:g} K1024", klt_cfg(30, st, T, steps, symbols=1024, space="trajectory"))
+                   for st in (0.01, 0.02, 0.035)]  # fmt: skip
 
 
 def _omnisat_fit_settings(steps: int) -> dict[str, Any]:
