@@ -92,7 +92,8 @@ class ActionPacketLogitsProcessor(LogitsProcessor):
         ):
             col, p = prev[0].shape[1], prev[1]
         else:
-            col = int(last_start.clamp(min=0).min())
+            opened = last_start[last_start >= 0]  # rows without a packet need no reading
+            col = int(opened.min()) if len(opened) else n
             p = torch.full((len(input_ids),), -1, dtype=torch.long, device=input_ids.device)
         for c in range(col, n):
             tok = input_ids[:, c]

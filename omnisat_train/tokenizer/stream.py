@@ -132,13 +132,14 @@ class CodeStream:
         return out
 
     def _spelled_out(self, flat: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Read ``end_of_dof`` symbols back to the stream: ``[B, S]`` symbols (-1 where a row ran out) and the
-        symbols each row used (the rest are extra). An end-of-DoF symbol where no DoF may end early stays in place
-        (a code of the wrong group)."""
+        """Read the BPE's symbols back to the stream: ``[B, S]`` symbols (-1 where a row ran out) and the symbols
+        each row used (the rest are extra). An end-of-DoF symbol where no DoF may end early stays in place (a code
+        of the wrong group); without ``end_of_dof`` every DoF is spelled out."""
         b = len(lengths)
         starts = np.cumsum(lengths) - lengths
         ends = starts + lengths
-        eods = np.append(np.flatnonzero(flat == self.eod), len(flat))  # a sentinel past every row
+        if self.eod is not None:
+            eods = np.append(np.flatnonzero(flat == self.eod), len(flat))  # a sentinel past every row
         # Where each DoF starts in `flat` and how many of its codes are spelled out: one DoF at a time (DoF-major:
         # the runs tile the stream in order), every row at once, O(rows) per DoF; then one gather for everything.
         run_at = np.empty((b, len(self.runs)), dtype=np.int64)
@@ -170,15 +171,10 @@ class CodeStream:
         position's range becomes -1, an extra one is dropped, a missing one stays -1; each is named in the chunk's
         repair note.
         """
-        if self.eod is not None:
-            sym, used = self._spelled_out(flat, lengths)
-        elif (lengths == self.length).all():  # the common case: every row complete
+        if self.eod is None and (lengths == self.length).all():  # fixed-length stream, every row complete
             sym, used = flat.reshape(len(lengths), self.length), lengths
         else:
-            used = np.minimum(lengths, self.length)
-            col = np.arange(self.length)[None]
-            at = np.where(col < used[:, None], (np.cumsum(lengths) - lengths)[:, None] + col, len(flat))
-            sym = np.append(flat, -1)[at]
+            sym, used = self._spelled_out(flat, lengths)
         in_range = (sym >= self.lo) & (sym < self.hi)
         codes = np.where(in_range, sym - self.lo, -1)
         missing = (sym < 0).sum(1)
