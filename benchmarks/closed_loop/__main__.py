@@ -46,6 +46,8 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--state-jitter", type=int, default=None,
                    help="move each training state token up to this many bins (data.state_jitter; 0: off; "
                         "default: the recipe's, 0 without state tokens)")
+    p.add_argument("--tail-steps", type=int, default=None,
+                   help="expert steps recorded past each demonstration's first success (default: the chunk length)")
     p.add_argument("--recipe", default="metaworld_cpu", help="training recipe (metaworld_gpu on one GPU)")
     p.add_argument("--device", default="cpu", help="where the closed-loop policy runs (cuda with metaworld_gpu)")
     p.add_argument("--no-bc", action="store_true", help="skip the MLP behaviour-cloning baseline")
@@ -184,7 +186,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     work = Path(a.work or (tempfile.mkdtemp(prefix="closed_loop_") if a.quick else "runs/closed_loop"))
     out = Path(a.out)
     data_cfg = SimDataConfig(tasks=tuple(tasks), episodes_per_task=a.demos, use_images=not a.no_images,
-                             state_bins=a.state_bins, state_tokens=not a.state_digits, vq_epochs=1 if a.quick else SimDataConfig.vq_epochs)  # fmt: skip
+                             state_bins=a.state_bins, state_tokens=not a.state_digits, tail_steps=a.tail_steps,
+                             vq_epochs=1 if a.quick else SimDataConfig.vq_epochs)  # fmt: skip
     if a.state_jitter is None:  # state digits (or no state) have no bins to move
         a.state_jitter = get_config(a.recipe).data.state_jitter if data_cfg.state_token_bins else 0
     loop_cfg = ClosedLoopConfig(tasks=tuple(tasks), episodes=a.eval_episodes, execute_steps=a.execute_steps,
