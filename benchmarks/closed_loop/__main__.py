@@ -149,6 +149,25 @@ def _tails_table(tails: dict[str, dict[str, dict[str, float]]], tasks: list[str]
     return "\n".join(rows)
 
 
+def _failures_table(cells: list[Any], tasks: list[str]) -> str:
+    """For each policy's last checkpoint: its failed episodes per task, the median smallest success distance they
+    reached and the median distance they ended at (metres; Meta-World's ``obj_to_target``)."""
+    rows = ["", "", "Failed episodes of the last checkpoint: how many, the median closest approach of the success "
+            "distance (metres; reach and push succeed within 0.05, pick-place within 0.07) and where they ended:", "",
+            "| policy | " + " | ".join(tasks) + " |", "|" + "---|" * (len(tasks) + 1)]  # fmt: skip
+    for c in cells:
+        if not c.details:
+            continue
+        cols = []
+        for t in tasks:
+            r = c.details[-1]["tasks"][t]
+            failed = [(m, f) for m, f, ok in zip(r.get("closest", []), r.get("final", []), r["successes"]) if not ok]
+            cols.append(f"{len(failed)}: {np.median([m for m, _ in failed]):.3f} / {np.median([f for _, f in failed]):.3f}"
+                        if failed else f"{sum(not ok for ok in r['successes'])}")  # fmt: skip
+        rows.append(f"| {c.tokenizer} s{c.seed} | " + " | ".join(cols) + " |")
+    return "\n".join(rows)
+
+
 def _plot(cells: list[Any], tasks: list[str], path: Path) -> None:
     plt = pyplot()
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
@@ -239,7 +258,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "open_loop_tails": tails,
         "seconds": round(time.perf_counter() - t0, 1),
     }
-    table = _table(cells, bc, tasks) + (_mae_table(open_loop, tasks) + _tails_table(tails, tasks) if open_loop else "")
+    table = _table(cells, bc, tasks) + _failures_table(cells, tasks)
+    table += _mae_table(open_loop, tasks) + _tails_table(tails, tasks) if open_loop else ""
     write_results(out, name, result, table)
     _plot(cells, tasks, out / f"{name}_success.png")
     print(table)

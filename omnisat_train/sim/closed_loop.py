@@ -9,8 +9,10 @@ not depend on which others share its batch (greedy decoding, no sampling).
 Measured per task: success rate, episode length (steps until success or the step limit), generation latency per
 chunk (the batch's latency divided among the chunks it produced is *not* what a robot sees, so both the batch
 call's wall time and its per-chunk share are reported), tokens per chunk, the fraction of invalid packets and the
-achieved control rate (simulated steps per wall-clock second of policy + simulator time). The first few episodes
-of each task are recorded as GIFs.
+achieved control rate (simulated steps per wall-clock second of policy + simulator time), and per episode the
+smallest success distance it reached (Meta-World's ``obj_to_target``) and the distance it ended at, so a failure
+by millimetres is told from one that went elsewhere. The first few episodes of each task are recorded
+as GIFs.
 """
 
 from __future__ import annotations
@@ -70,7 +72,17 @@ class TaskResult:
     invalid_frac: float
     control_hz: float
     """Simulated steps per second of (policy + simulator) wall time, all episodes of the task together."""
+    closest: list[float] = field(default_factory=list)
+    """Per episode, the smallest success distance it reached (Meta-World's ``obj_to_target``, metres): a failure
+    that came within millimetres of the task's threshold reads differently from one that went elsewhere."""
+    final: list[float] = field(default_factory=list)
+    """Per episode, the success distance at its last step."""
     videos: list[str] = field(default_factory=list)
+
+    def failed_closest_median(self) -> float:
+        """Median closest approach of the failed episodes (nan when none failed)."""
+        failed = [c for c, ok in zip(self.closest, self.successes) if not ok]
+        return float(np.median(failed)) if failed else float("nan")
 
 
 @dataclass
@@ -89,6 +101,8 @@ class ClosedLoopReport:
             out[f"{prefix}/success/{name}"] = r.success_rate
             out[f"{prefix}/episode_steps/{name}"] = r.mean_episode_steps
             out[f"{prefix}/chunk_latency_ms/{name}"] = r.chunk_latency_ms_per_chunk
+            if r.closest:  # moves before the success rate does: how near the goal the episodes get
+                out[f"{prefix}/closest_goal_m/{name}"] = float(np.median(r.closest))
         return out
 
     def to_dict(self) -> dict[str, Any]:
@@ -155,6 +169,8 @@ def run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLoo
 def _run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLoopConfig, *,
               video_dir: Path | None, progress: bool, pool: EnvPool) -> TaskResult:  # fmt: skip
     successes, lengths, latencies, per_chunk, tokens, invalid = [], [], [], [], [], []
+    closest_all: list[float] = []
+    final_all: list[float] = []
     busy, steps_total, videos = 0.0, 0, []
     bar = tqdm(total=cfg.episodes, desc=f"closed loop {task}", unit="ep", disable=not progress, dynamic_ncols=True)
     for first in range(0, cfg.episodes, cfg.batch_size):
@@ -167,6 +183,7 @@ def _run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLo
         plans: list[list[np.ndarray]] = [[] for _ in envs]
         done = [False] * len(envs)
         ok = [False] * len(envs)
+        closest = [np.inf] * len(envs)
         while not all(done):
             need = [i for i in range(len(envs)) if not done[i] and not plans[i]]
             if need:
@@ -186,6 +203,7 @@ def _run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLo
                 action = plans[i].pop(0)
                 look = record[i] or (adapter.view and not plans[i])  # the next re-plan needs the frame
                 obs[i], ok[i], done[i] = envs[i].step(action, render=bool(look))
+                closest[i] = min(closest[i], envs[i].goal_distance)
                 steps_total += 1
                 if record[i]:
                     frames[i].append(obs[i].image)
@@ -193,6 +211,8 @@ def _run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLo
         for i, env in enumerate(envs):
             successes.append(ok[i])
             lengths.append(env.steps)
+            closest_all.append(round(float(closest[i]), 5))
+            final_all.append(round(env.goal_distance, 5))
             if record[i] and video_dir is not None:
                 path = Path(video_dir) / f"{task}_ep{first + i:03d}_{'success' if ok[i] else 'fail'}.gif"
                 _save_gif(frames[i][::4], path, FPS / 4)  # every 4th frame at 20 fps: real time, 4x smaller
@@ -204,7 +224,8 @@ def _run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLo
         task=task, episodes=len(successes), success_rate=float(np.mean(successes)), successes=successes,
         mean_episode_steps=float(np.mean(lengths)), chunk_latency_ms_p50=float(np.median(latencies)),
         chunk_latency_ms_per_chunk=float(np.mean(per_chunk)), tokens_per_chunk=float(np.mean(tokens)),
-        invalid_frac=float(np.mean(invalid)), control_hz=steps_total / max(busy, 1e-9), videos=videos,
+        invalid_frac=float(np.mean(invalid)), control_hz=steps_total / max(busy, 1e-9), closest=closest_all,
+        final=final_all, videos=videos,
     )  # fmt: skip
 
 

@@ -86,6 +86,9 @@ class MetaWorldTask:
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
             self.renderer.scene.flags[flag] = False
         self.steps = 0
+        self.goal_distance = float("nan")
+        """Meta-World's own success distance after the last step (``info["obj_to_target"]``: the fingertips' centre
+        to the goal on reach, the object to the goal on push / pick-place), in metres."""
         self._raw: np.ndarray | None = None
 
     def _observe(self, raw: np.ndarray, render: bool = True) -> Observation:
@@ -101,6 +104,7 @@ class MetaWorldTask:
         self.env.seed(int(seed))
         raw, _ = self.env.reset()
         self.steps = 0
+        self.goal_distance = float("nan")
         return self._observe(raw)
 
     def step(self, action: np.ndarray, *, render: bool = True) -> tuple[Observation, bool, bool]:
@@ -112,6 +116,7 @@ class MetaWorldTask:
         raw, _, _, _, info = self.env.step(np.clip(a, -1.0, 1.0))
         self.steps += 1
         success = bool(info["success"])
+        self.goal_distance = float(info["obj_to_target"])
         return self._observe(raw, render), success, success or self.steps >= self.max_steps
 
     def expert_action(self) -> np.ndarray:

@@ -67,11 +67,13 @@ class _IO:
 
 
 class ReachFromState:
-    """A chunked policy that moves toward the goal it reads in the state (the expert's rule, p=5)."""
+    """A chunked policy that moves toward the goal it reads in the state (the expert's rule, p=5), or toward a point
+    ``z_offset`` metres above it."""
 
-    def __init__(self) -> None:
+    def __init__(self, z_offset: float = 0.0) -> None:
         self.embodiments = {"metaworld": _IO()}
         self.calls: list[int] = []
+        self.aim = np.array([0.0, 0.0, z_offset])
 
     def infer_batch(self, observations):
         self.calls.append(len(observations))
@@ -79,7 +81,7 @@ class ReachFromState:
         for o in observations:
             assert o["images"]["observation.images.corner"].shape == (32, 32, 3)
             s = o["state"]
-            delta = np.clip(5.0 * (s[7:10] - s[0:3]), -1, 1)
+            delta = np.clip(5.0 * (s[7:10] + self.aim - s[0:3]), -1, 1)
             outs.append(PolicyOutput(np.tile(np.r_[delta, 0.0], (16, 1)).astype(np.float32), True, 3, 0.0))
         return outs
 
@@ -96,5 +98,18 @@ def test_closed_loop_runs_batched_episodes_and_records(tmp_path):
     assert len(r.videos) == 1 and (tmp_path / r.videos[0].split("/")[-1]).stat().st_size > 1000
     m = report.metrics()
     assert m["eval/success/reach-v3"] == 1.0 and m["eval/success/mean"] == 1.0
+    assert all(c <= 0.05 for c in r.closest) and m["eval/closest_goal_m/reach-v3"] == pytest.approx(np.median(r.closest))
     # Execute 4 of 16 steps: a 40-step episode re-plans ~10 times (one batched call for both episodes).
     assert sum(policy.calls) >= 3 * r.mean_episode_steps / 4 - 3
+
+
+def test_closed_loop_records_how_near_a_failure_came():
+    """Reach succeeds on the fingertips' centre, which sits 4.5 cm below the hand position the state reports: a
+    policy that parks the hand 1 cm below the goal fails by ~5 mm, and one 1 cm above it succeeds."""
+    cfg = ClosedLoopConfig(tasks=("reach-v3",), episodes=2, batch_size=2, execute_steps=8, max_steps=100,
+                           videos_per_task=0, image_size=32)  # fmt: skip
+    low = evaluate_closed_loop(ReachFromState(-0.01), cfg, embodiment="metaworld", progress=False).tasks["reach-v3"]
+    assert low.success_rate == 0.0 and low.failed_closest_median() == pytest.approx(0.055, abs=0.003)
+    assert all(abs(f - 0.055) < 0.003 for f in low.final)  # it parked there
+    high = evaluate_closed_loop(ReachFromState(0.01), cfg, embodiment="metaworld", progress=False).tasks["reach-v3"]
+    assert high.success_rate == 1.0 and np.isnan(high.failed_closest_median()) and max(high.closest) <= 0.05
