@@ -39,7 +39,12 @@ def test_quick_benchmark_writes_results_and_logs_success(tmp_path):
     assert set(tails) == {"omnisat s0", "fast s0", "MLP BC"}
     for t in tails.values():
         assert 0.0 <= t["reach-v3"]["p90"] <= t["reach-v3"]["p99"] < 2.0 and 0.0 <= t["reach-v3"]["gross"] <= 1.0
-    assert "share of chunks with error > 0.2" in (out / "closed_loop_quick.md").read_text()
+    md = (out / "closed_loop_quick.md").read_text()
+    assert "share of chunks with error > 0.2" in md and "Failed episodes of the last checkpoint" in md
+    for c in cells.values():  # every episode's closest approach and final success distance, in metres
+        (task,) = c["details"][0]["tasks"].values()
+        assert len(task["closest"]) == len(task["final"]) == 2
+        assert all(0.0 <= m <= f < 1.0 for m, f in zip(task["closest"], task["final"]))
     # The hook logged the closed-loop metrics and the video into the run's metrics (the dashboard path).
     run = tmp_path / "w" / "runs" / cells["omnisat"]["run_name"]
     assert cells["omnisat"]["run_name"].startswith("omnisat_seed0_2_every2_")  # the cell key names the run
