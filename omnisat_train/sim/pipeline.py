@@ -48,7 +48,9 @@ class SimDataConfig:
     """Action chunk T in steps (0.2 s at 80 Hz)."""
     tail_steps: int | None = None
     """Expert steps recorded after each demonstration's first success (None: ``chunk_steps``), so that samples
-    start all the way to the success and the final approach is trained (``omnisat_train.sim.demos``)."""
+    start all the way to the success and the final approach is trained (``omnisat_train.sim.demos``). 48 was
+    measured too (``docs/closed_loop.md``, session 10): it stops a policy drifting past the reach goal, but at the
+    same step budget reach did not move (0.78) and push / pick-place fell (0.92 -> 0.60, 0.76 -> 0.36)."""
     keyframe_stride_steps: int = 4
     """Steps between training keyframes (every keyframe is one sample: the policy sees the current frame only)."""
     state_bins: int = 256
