@@ -106,18 +106,22 @@ def omnisat_grid(quick: bool, steps: int, T: int) -> list[tuple[str, Any]]:
 #: The rate knob of the ``klt`` quantizer (normalized units) and the control points of the KLT grid.
 KLT_STEPS = (0.02, 0.035, 0.06, 0.1, 0.17, 0.3)
 KLT_NUM_CTRL = (12, 20, 30)
+#: The fine end of the default's family (N30, 1024 symbols, the spline's ridge at 1e-6): MAE 1e-2 to ~3e-3.
+FINE_STEPS = (0.012, 0.02, 0.035, 0.06)
 
 
 def klt_cfg(n: int | str, step: float, T: int, steps: int, symbols: int = 1024, vocab: int = 2048,
-            space: str = "control") -> Any:  # fmt: skip
+            space: str = "control", ridge: float | None = None) -> Any:  # fmt: skip
     """B-spline control points -> KLT (orthonormal in ``space``: control points or the decoded trajectory) ->
     scalar quantization at ``step`` (position, rotation and any other continuous group), the default's gripper (one
-    degree-0 segment per step, one 64-code level) unchanged."""
+    degree-0 segment per step, one 64-code level) unchanged; ``ridge`` replaces the spline fit's (the config's
+    default where None)."""
     from omnisat_train.tokenizer.config import GroupConfig, OmniSATConfig
 
     klt = GroupConfig(symbols, 3, num_ctrl=n, scalar_step=step, klt_space=space)
     groups = {"position": klt, "rotation": klt, "gripper": GroupConfig(64, 0, num_ctrl=T, num_levels=1)}
-    return OmniSATConfig(groups=groups, default_group=klt, bpe_vocab_size=vocab,
+    extra = {} if ridge is None else {"ridge": ridge}
+    return OmniSATConfig(groups=groups, default_group=klt, bpe_vocab_size=vocab, **extra,
                          **_omnisat_fit_settings(steps))  # fmt: skip
 
 
@@ -133,8 +137,14 @@ def klt_traj_grid(steps: int, T: int) -> list[tuple[str, Any]]:
     grid = [(f"OmniSAT klt-traj N{n} s{st:g}", klt_cfg(n, st, T, steps, symbols=512, space="trajectory"))
             for n in (20, 30) for st in KLT_STEPS]  # fmt: skip
     # The fine end with twice the symbols: at 512 the finest steps clip the largest components (round 4).
-    return grid + [(f"OmniSAT klt-traj N30 s{st:g} K1024", klt_cfg(30, st, T, steps, symbols=1024, space="trajectory"))
-                   for st in (0.01, 0.02, 0.035)]  # fmt: skip
+    grid += [(f"OmniSAT klt-traj N30 s{st:g} K1024", klt_cfg(30, st, T, steps, symbols=1024, space="trajectory"))
+             for st in (0.01, 0.02, 0.035)]  # fmt: skip
+    # ... and with a spline that can interpolate: at N = T = 30 the default ridge (1e-3) shrinks the chunk's
+    # high-frequency part, a fit floor of 4e-3 on robosuite (round 5). The trajectory-space KLT does not need the
+    # ridge's conditioning (it quantizes in the decoded trajectory's metric), so 1e-6 leaves only the rounding.
+    return grid + [(f"OmniSAT klt-traj N30 s{st:g} K1024 ridge1e-6",
+                    klt_cfg(30, st, T, steps, symbols=1024, space="trajectory", ridge=1e-6))
+                   for st in FINE_STEPS]  # fmt: skip
 
 
 def _omnisat_fit_settings(steps: int) -> dict[str, Any]:
