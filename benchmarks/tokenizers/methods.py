@@ -116,9 +116,10 @@ def klt_cfg(n: int | str, step: float, T: int, steps: int, symbols: int = 1024, 
     scalar quantization at ``step`` (position, rotation and any other continuous group), the default's gripper (one
     degree-0 segment per step, one 64-code level) unchanged; ``ridge`` replaces the spline fit's (the config's
     default where None)."""
-    from omnisat_train.tokenizer.config import GroupConfig, OmniSATConfig
+    from omnisat_train.tokenizer.config import DEFAULT_CONTINUOUS, GroupConfig, OmniSATConfig
 
-    klt = GroupConfig(symbols, 3, num_ctrl=n, scalar_step=step, klt_space=space)
+    rounding = DEFAULT_CONTINUOUS.scalar_rounding if space == "trajectory" else 0.5  # the default's family
+    klt = GroupConfig(symbols, 3, num_ctrl=n, scalar_step=step, klt_space=space, scalar_rounding=rounding)
     groups = {"position": klt, "rotation": klt, "gripper": GroupConfig(64, 0, num_ctrl=T, num_levels=1)}
     extra = {} if ridge is None else {"ridge": ridge}
     return OmniSATConfig(groups=groups, default_group=klt, bpe_vocab_size=vocab, **extra,

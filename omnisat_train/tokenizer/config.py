@@ -34,6 +34,11 @@ class GroupConfig:
     the same amount, as FAST's orthonormal DCT does. A spline's control points swing wider than the curve in their
     high-frequency components, which the control-space KLT paid full rate for although the decode smooths them
     out: the trajectory space spends 4-13% fewer ideal tokens at the same error (docs/tokenizer.md)."""
+    scalar_rounding: float = 0.5
+    """The ``klt`` quantizer's rounding offset ``f``: a component's integer is ``sign(c) floor(|c| / step + f)``.
+    0.5 rounds to the nearest multiple of the step; below 0.5 the zero bin widens (a dead zone, as video coders
+    quantize transform coefficients), so more small components become the zero symbol the BPE merges into runs,
+    for a slightly larger error per component (at most ``(1 - f) step``). Decoding is the same either way."""
 
 
 #: Default epoch budget of a fit (see :attr:`OmniSATConfig.epochs`).
@@ -42,7 +47,7 @@ DEFAULT_EPOCHS = 2.0
 #: Fields added after format 1, with the value that reproduces the behaviour before they existed: left out of
 #: :meth:`OmniSATConfig.to_dict` (and the content hash) while they hold it, filled in when a saved file lacks them.
 LEGACY_FIELDS: dict[str, Any] = {"end_of_dof": False}
-GROUP_LEGACY_FIELDS: dict[str, Any] = {"scalar_step": None, "klt_space": "control"}
+GROUP_LEGACY_FIELDS: dict[str, Any] = {"scalar_step": None, "klt_space": "control", "scalar_rounding": 0.5}
 
 
 def _paper_groups() -> dict[str, GroupConfig]:
@@ -59,8 +64,9 @@ def _paper_groups() -> dict[str, GroupConfig]:
 #: a fit floor of 3.6e-2 (N20: 1.4e-2); step 0.1 lands near the error of FAST at scale 10 (robosuite 1.9e-2, PUMA
 #: 2.3e-2); 512 symbols leave the 2048 vocabulary ~5% fewer tokens than 1024 at equal error (docs/tokenizer.md).
 #: The KLT orthonormal in the trajectory's space (round 3): robosuite 13% fewer tokens at the same error.
+#: A dead zone (rounding offset 0.4, round 5): 1-4% fewer tokens at the same error on robosuite and PUMA.
 DEFAULT_CONTINUOUS = GroupConfig(
-    codebook_size=512, degree=3, num_ctrl=20, scalar_step=0.1, klt_space="trajectory"
+    codebook_size=512, degree=3, num_ctrl=20, scalar_step=0.1, klt_space="trajectory", scalar_rounding=0.4
 )
 
 
@@ -199,6 +205,8 @@ class OmniSATConfig:
                 raise ValueError(f"group {name!r}: num_levels must be >= 1, got {g.num_levels}")
             if g.scalar_step is not None and not g.scalar_step > 0:
                 raise ValueError(f"group {name!r}: scalar_step must be > 0 or None, got {g.scalar_step}")
+            if not 0 < g.scalar_rounding <= 0.5:
+                raise ValueError(f"group {name!r}: scalar_rounding must be in (0, 0.5], got {g.scalar_rounding}")
             if g.klt_space not in ("control", "trajectory"):
                 raise ValueError(f"group {name!r}: klt_space must be 'control' or 'trajectory', got {g.klt_space!r}")
         if self.steps is None and self.epochs is None:

@@ -9,7 +9,8 @@ An item is one DoF's vector of N control points (as for the residual VQ, so a gr
 the symbols, across embodiments). ``fit`` computes the mean and the eigenvectors of the items' covariance (the KLT,
 components by descending variance); ``encode`` rotates, divides by ``step`` and rounds: code
 ``round(c_k / step) + K // 2`` clipped to ``[0, K)``, one code per component, component 0 (the largest) first.
-``decode`` inverts it; a missing code (-1) contributes nothing (its component decodes to the mean).
+``decode`` inverts it; a missing code (-1) contributes nothing (its component decodes to the mean). With a rounding
+offset ``f < 0.5`` the integer is ``sign(c) floor(|c| / step + f)`` instead (a dead zone around zero, round 5).
 
 With a ``metric`` ``M`` (``B^T B`` of the spline basis at the fit's chunk length) the components are orthonormal
 in the decoded trajectory's space instead: the KLT of ``M^(1/2) (c - mean)``, so the analysis matrix is
@@ -33,10 +34,14 @@ from .rvq import ResidualVQ
 class ScalarKLT(nn.Module):
     """KLT + uniform scalar quantization of ``dim``-dimensional items into ``dim`` codes of ``num_symbols`` each."""
 
-    def __init__(self, dim: int, num_symbols: int, step: float, metric: np.ndarray | None = None) -> None:
+    def __init__(self, dim: int, num_symbols: int, step: float, metric: np.ndarray | None = None,
+                 rounding: float = 0.5) -> None:  # fmt: skip
         super().__init__()
         if not step > 0:
             raise ValueError(f"ScalarKLT: step must be > 0, got {step}")
+        if not 0 < rounding <= 0.5:
+            raise ValueError(f"ScalarKLT: rounding must be in (0, 0.5], got {rounding}")
+        self.rounding = float(rounding)
         if num_symbols < 2:
             raise ValueError(f"ScalarKLT: num_symbols must be >= 2, got {num_symbols}")
         self.dim, self.num_symbols, self.step = dim, num_symbols, float(step)
@@ -89,7 +94,10 @@ class ScalarKLT(nn.Module):
             raise ValueError("ScalarKLT.encode: non-finite input")
         coef = (xs - self.mean.cpu().numpy()) @ self.basis.cpu().numpy()
         half = self.num_symbols // 2
-        q = np.clip(np.rint(coef / self.step) + half, 0, self.num_symbols - 1).astype(np.int64)
+        r = coef / self.step
+        # 0.5: round half to even (np.rint, as files saved before ``rounding`` existed); below: a dead zone.
+        q = np.rint(r) if self.rounding == 0.5 else np.sign(r) * np.floor(np.abs(r) + self.rounding)
+        q = np.clip(q + half, 0, self.num_symbols - 1).astype(np.int64)
         return torch.from_numpy(q).to(x.device)
 
     def decode(self, codes: torch.Tensor) -> torch.Tensor:

@@ -97,7 +97,7 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
                 gc.num_ctrl, gc.degree, config.ridge, resample_short=config.resample_short
             )
             quantizers[g] = (
-                ScalarKLT(gc.num_ctrl, gc.codebook_size, gc.scalar_step, metric=(
+                ScalarKLT(gc.num_ctrl, gc.codebook_size, gc.scalar_step, rounding=gc.scalar_rounding, metric=(
                     self.splines[g].gram(config.chunk_len) if gc.klt_space == "trajectory" else None))
                 if gc.scalar_step is not None
                 else ResidualVQ(

@@ -76,6 +76,33 @@ def test_trajectory_metric_makes_components_orthonormal_in_the_decoded_chunk():
         ScalarKLT(10, 4096, 0.02, metric=-gram)
 
 
+def test_dead_zone_rounds_more_components_to_zero_within_its_error_bound():
+    rng = np.random.default_rng(2)
+    x = torch.from_numpy(rng.laplace(size=(2000, 8)) * np.linspace(1.0, 0.05, 8)).float()
+    plain, dead = ScalarKLT(8, 4096, 0.1), ScalarKLT(8, 4096, 0.1, rounding=0.3)
+    plain.fit(x)
+    dead.fit(x)
+    half = 4096 // 2
+    cp, cd = plain.encode(x), dead.encode(x)
+    assert int((cd == half).sum()) > int((cp == half).sum())  # a wider zero bin
+    assert (cd - half).abs().le((cp - half).abs()).all()  # never a larger integer than rounding gives
+    coef_err = ((dead.decode(cd).double() - x.double()).numpy()) @ dead.basis.numpy()  # per component
+    assert np.abs(coef_err).max() <= 0.7 * 0.1 + 1e-5  # (1 - f) step
+    with pytest.raises(ValueError, match="rounding"):
+        ScalarKLT(8, 512, 0.1, rounding=0.6)
+    with pytest.raises(ValueError, match="scalar_rounding"):
+        OmniSATConfig(groups={"position": GroupConfig(512, 3, scalar_step=0.1, scalar_rounding=0.0)})
+
+
+def test_scalar_rounding_is_written_only_when_it_is_not_the_earlier_rounding(klt_tok):
+    """Files saved before ``scalar_rounding`` rounded to the nearest step: the field is left out of their dict (and
+    hash) at 0.5, and the default's dead zone is written and loads back."""
+    assert "scalar_rounding" not in klt_tok.config.to_dict()["groups"]["position"]
+    d = preset("default").to_dict()
+    assert d["groups"]["position"]["scalar_rounding"] == 0.4
+    assert OmniSATConfig.from_dict(d).groups["position"].scalar_rounding == 0.4
+
+
 def test_trajectory_klt_saves_loads_and_keeps_the_earlier_dict(panda_episodes, panda_chunks, klt_tok, tmp_path):
     """``klt_space="trajectory"`` is written to the config (and the hash) and its synthesis matrix to the file; a
     control-space config keeps the dict it had before the field existed."""
