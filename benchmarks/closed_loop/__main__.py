@@ -48,6 +48,9 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
                         "default: the recipe's, 0 without state tokens)")
     p.add_argument("--tail-steps", type=int, default=None,
                    help="expert steps recorded past each demonstration's first success (default: the chunk length)")
+    p.add_argument("--expert-aim", default=SimDataConfig.expert_aim, choices=("hand", "fingertips"),
+                   help="where the experts steer on reach: the hand (Meta-World's experts) or the fingertips, "
+                        "where success is measured")
     p.add_argument("--recipe", default="metaworld_cpu", help="training recipe (metaworld_gpu on one GPU)")
     p.add_argument("--device", default="cpu", help="where the closed-loop policy runs (cuda with metaworld_gpu)")
     p.add_argument("--no-bc", action="store_true", help="skip the MLP behaviour-cloning baseline")
@@ -105,7 +108,8 @@ def _diagnose(a: argparse.Namespace, cells: list[Any], work: Path, data_cfg: Any
     from omnisat_train.sim.pipeline import embodiment_spec
 
     eps = validation_episodes(tasks, a.diagnose_episodes, image_size=data_cfg.image_size, camera=data_cfg.camera,
-                              tail_steps=data_cfg.demo_tail_steps)  # the same windows as the training demos
+                              tail_steps=data_cfg.demo_tail_steps,  # the same windows as the training demos
+                              expert_aim=data_cfg.expert_aim)  # fmt: skip
     train = [e for e in read_spec_episodes(embodiment_spec(work / "demos", data_cfg)) if isinstance(e, Episode)]
     seen = training_episodes(train, tasks, a.diagnose_episodes)
     kw = {"embodiment": EMBODIMENT, "view": CAMERA_KEY.format(data_cfg.camera), "horizon": data_cfg.chunk_steps,
@@ -206,6 +210,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out = Path(a.out)
     data_cfg = SimDataConfig(tasks=tuple(tasks), episodes_per_task=a.demos, use_images=not a.no_images,
                              state_bins=a.state_bins, state_tokens=not a.state_digits, tail_steps=a.tail_steps,
+                             expert_aim=a.expert_aim,
                              vq_epochs=1 if a.quick else SimDataConfig.vq_epochs)  # fmt: skip
     if a.state_jitter is None:  # state digits (or no state) have no bins to move
         a.state_jitter = get_config(a.recipe).data.state_jitter if data_cfg.state_token_bins else 0

@@ -18,14 +18,16 @@ VALIDATION_SEED_BASE = 500_000
 
 
 def validation_episodes(tasks: list[str], per_task: int, *, image_size: int = 64, camera: str = "corner",
-                        max_steps: int = 200, tail_steps: int = 0) -> list[dict[str, Any]]:  # fmt: skip
+                        max_steps: int = 200, tail_steps: int = 0,
+                        expert_aim: str = "hand") -> list[dict[str, Any]]:  # fmt: skip
     """Successful expert episodes on unseen seeds: ``{"task", "instruction", "images", "state", "actions"}``."""
     from omnisat_train.sim.demos import rollout_expert
     from omnisat_train.sim.metaworld import MetaWorldTask
 
     out = []
     for task in tasks:
-        with MetaWorldTask(task, image_size=image_size, camera=camera, max_steps=max_steps) as env:
+        with MetaWorldTask(task, image_size=image_size, camera=camera, max_steps=max_steps,
+                           expert_aim=expert_aim) as env:  # fmt: skip
             seed = VALIDATION_SEED_BASE
             while sum(e["task"] == task for e in out) < per_task:
                 ep, ok = rollout_expert(env, seed, tail_steps=tail_steps)

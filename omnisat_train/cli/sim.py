@@ -39,6 +39,9 @@ def add_parser(sub: Any) -> None:
         q.add_argument("--action-noise", type=float, default=0.0, help="DART noise on the executed expert action")
         q.add_argument("--tail-steps", type=int, default=16,
                        help="expert steps recorded after each success (at least the 16-step training chunk)")
+        q.add_argument("--expert-aim", default="hand", choices=("hand", "fingertips"),
+                       help="where the experts steer on reach: the hand (Meta-World's experts) or the fingertips, "
+                       "where success is measured")  # fmt: skip
 
 
 def _need_sim() -> None:
@@ -51,7 +54,7 @@ def demos(args: argparse.Namespace) -> int:
     from omnisat_train.sim.demos import record_demos
 
     report = record_demos(args.tasks.split(","), args.episodes, args.out, action_noise=args.action_noise,
-                          tail_steps=args.tail_steps)  # fmt: skip
+                          tail_steps=args.tail_steps, expert_aim=args.expert_aim)  # fmt: skip
     for task, r in report.tasks.items():
         print(f"  {task}: {r['kept']} episodes ({r['dropped']} failed expert runs dropped), {r['mean_steps']:.0f} steps")
     print(f"wrote {args.out} (LeRobot v3.0, {report.seconds:.0f} s)")
@@ -65,7 +68,8 @@ def build(args: argparse.Namespace) -> int:
 
     cfg = SimDataConfig(tasks=tuple(args.tasks.split(",")), episodes_per_task=args.episodes,
                         action_noise=args.action_noise, use_images=not args.no_images, state_bins=args.state_bins,
-                        state_tokens=not args.state_digits, tail_steps=args.tail_steps)
+                        state_tokens=not args.state_digits, tail_steps=args.tail_steps,
+                        expert_aim=args.expert_aim)  # fmt: skip
     a = build_sim_data(args.out, cfg, tokenizer=args.tokenizer)
     print(f"wrote {a.shard_dir} ({a.info['episodes']} episodes, {a.info['steps']} steps)")
     cmd = ["accelerate", "launch", "recipes/emu3_finetune.py", "--config", "metaworld_cpu",

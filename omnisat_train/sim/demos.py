@@ -86,9 +86,11 @@ def rollout_expert(task: MetaWorldTask, seed: int, *, action_noise: float = 0.0,
 
 
 def _record_task(writer: Any, name: str, episodes: int, bar: Any, *, view: str, seed_base: int, image_size: int,
-                 camera: str, max_steps: int, action_noise: float, tail_steps: int) -> dict[str, Any]:  # fmt: skip
+                 camera: str, max_steps: int, action_noise: float, tail_steps: int,
+                 expert_aim: str) -> dict[str, Any]:  # fmt: skip
     kept, dropped, steps, t0 = 0, 0, [], time.perf_counter()
-    with MetaWorldTask(name, image_size=image_size, camera=camera, max_steps=max_steps) as task:
+    with MetaWorldTask(name, image_size=image_size, camera=camera, max_steps=max_steps,
+                       expert_aim=expert_aim) as task:  # fmt: skip
         seed = seed_base
         while kept < episodes:
             if dropped > episodes:
@@ -117,11 +119,13 @@ def record_demos(
     max_steps: int = 200,
     action_noise: float = 0.0,
     tail_steps: int = 16,
+    expert_aim: str = "hand",
     progress: bool = True,
 ) -> DemoReport:
     """Record ``episodes_per_task`` successful expert episodes of each task into a LeRobot dataset at
     ``out_dir`` (written atomically: the folder appears complete or not at all), each with ``tail_steps`` steps
-    after its first success (keep it at least the training chunk length: see the module docstring)."""
+    after its first success (keep it at least the training chunk length: see the module docstring); ``expert_aim``
+    is where the experts steer (:data:`omnisat_train.sim.metaworld.EXPERT_AIMS`)."""
     from omnisat_train.episodes.lerobot_write import LeRobotWriter
 
     if episodes_per_task < 1:
@@ -141,10 +145,11 @@ def record_demos(
         for name in tasks:
             report.tasks[name] = _record_task(writer, name, episodes_per_task, bar, view=view, seed_base=seed_base,
                                               image_size=image_size, camera=camera, max_steps=max_steps,
-                                              action_noise=action_noise, tail_steps=tail_steps)  # fmt: skip
+                                              action_noise=action_noise, tail_steps=tail_steps,
+                                              expert_aim=expert_aim)  # fmt: skip
     bar.close()
     report.seconds = round(time.perf_counter() - t0, 2)
     atomic_write_json(Path(out_dir) / "meta" / "omnisat_demos.json", {
-        **asdict(report), "action_noise": action_noise, "tail_steps": tail_steps, "seed_base": seed_base,
+        **asdict(report), "action_noise": action_noise, "tail_steps": tail_steps, "expert_aim": expert_aim, "seed_base": seed_base,
         "camera": camera, "image_size": image_size})  # fmt: skip
     return report

@@ -34,6 +34,7 @@ FPS = 80.0
 ACTION_DIM = 4
 #: Indices of the 39-D observation fed as state: hand xyz, gripper opening, object xyz, goal xyz.
 STATE_DIMS = (0, 1, 2, 3, 4, 5, 6, 36, 37, 38)
+HAND_DIMS, GOAL_DIMS = [0, 1, 2], [36, 37, 38]
 #: The tasks of the benchmark and their instruction (what the language model reads).
 INSTRUCTIONS = {
     "reach-v3": "reach the red goal position",
@@ -42,6 +43,14 @@ INSTRUCTIONS = {
     "drawer-open-v3": "open the drawer",
     "button-press-topdown-v3": "press the button from the top",
 }
+
+
+#: Tasks whose success Meta-World measures at the fingertips' centre (``tcp_center``), not at an object.
+FINGERTIP_GOAL_TASKS = ("reach-v3", "reach-wall-v3")
+#: Where a scripted expert steers: ``"hand"`` (Meta-World's own experts: the hand position of the observation onto
+#: the goal) or ``"fingertips"`` (the same expert, shown the goal moved by the fingertips' offset from the hand, so
+#: that on :data:`FINGERTIP_GOAL_TASKS` the point success is measured at ends on the goal).
+EXPERT_AIMS = ("hand", "fingertips")
 
 
 def _expert_class_name(task: str) -> str:
@@ -64,7 +73,8 @@ class Observation:
 class MetaWorldTask:
     """One Meta-World task with seeded layouts, a fast renderer and its expert."""
 
-    def __init__(self, task: str, *, image_size: int = 64, camera: str = "corner", max_steps: int = 200) -> None:
+    def __init__(self, task: str, *, image_size: int = 64, camera: str = "corner", max_steps: int = 200,
+                 expert_aim: str = "hand") -> None:  # fmt: skip
         import metaworld.policies as policies
         import mujoco
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE as envs
@@ -73,7 +83,10 @@ class MetaWorldTask:
         if key not in envs:
             known = sorted(k.removesuffix("-goal-observable") for k in envs)
             raise ValueError(f"unknown Meta-World task {task!r} (known: {', '.join(known)})")
+        if expert_aim not in EXPERT_AIMS:
+            raise ValueError(f"expert_aim must be one of {EXPERT_AIMS}, got {expert_aim!r}")
         self.task, self.camera, self.max_steps, self.image_size = task, camera, max_steps, image_size
+        self.expert_aim = expert_aim
         self.instruction = INSTRUCTIONS.get(task, task.removesuffix("-v3").replace("-", " "))
         self.env = envs[key]()
         self.env._freeze_rand_vec = False
@@ -123,7 +136,15 @@ class MetaWorldTask:
         """The scripted expert's action for the current observation."""
         if self._raw is None:
             raise RuntimeError("reset() first")
-        return np.asarray(self.expert.get_action(self._raw), dtype=np.float32)
+        raw = self._raw
+        if self.expert_aim == "fingertips" and self.task in FINGERTIP_GOAL_TASKS:
+            # Reach succeeds when the fingertips' centre, 4.5 cm below the observed hand, is within 5 cm of the goal.
+            # The shipped expert puts the hand on the goal, leaving the fingertips 5 mm inside the radius, so a
+            # policy that copies it to within 5 mm from below fails (docs/closed_loop.md, session 10). Shown the goal
+            # moved up by that offset, the same expert ends with the fingertips on the goal: 5 cm of margin all round.
+            raw = raw.copy()
+            raw[GOAL_DIMS] += raw[HAND_DIMS] - np.asarray(self.env.tcp_center)
+        return np.asarray(self.expert.get_action(raw), dtype=np.float32)
 
     def close(self) -> None:
         self.renderer.close()

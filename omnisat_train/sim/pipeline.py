@@ -51,6 +51,10 @@ class SimDataConfig:
     start all the way to the success and the final approach is trained (``omnisat_train.sim.demos``). 48 was
     measured too (``docs/closed_loop.md``, session 10): it stops a policy drifting past the reach goal, but at the
     same step budget reach did not move (0.78) and push / pick-place fell (0.92 -> 0.60, 0.76 -> 0.36)."""
+    expert_aim: str = "hand"
+    """Where the scripted experts steer (``omnisat_train.sim.metaworld.EXPERT_AIMS``): ``"hand"``, Meta-World's own
+    experts, or ``"fingertips"``, which on reach puts the fingertips' centre (where success is measured) on the goal
+    instead of the hand, 4.5 cm above them (``docs/closed_loop.md``, session 11)."""
     keyframe_stride_steps: int = 4
     """Steps between training keyframes (every keyframe is one sample: the policy sees the current frame only)."""
     state_bins: int = 256
@@ -129,10 +133,12 @@ def _check_demos(demos: Path, cfg: SimDataConfig) -> None:
         return
     rec = json.loads(path.read_text())
     want = {"tasks": sorted(cfg.tasks), "episodes": cfg.episodes_per_task, "action_noise": cfg.action_noise,
-            "tail_steps": cfg.demo_tail_steps, "image_size": cfg.image_size, "camera": cfg.camera}  # fmt: skip
+            "tail_steps": cfg.demo_tail_steps, "expert_aim": cfg.expert_aim, "image_size": cfg.image_size,
+            "camera": cfg.camera}  # fmt: skip
     got = {"tasks": sorted(rec["tasks"]), "episodes": min(t["kept"] for t in rec["tasks"].values()),
            "action_noise": rec["action_noise"], "tail_steps": rec.get("tail_steps", 0),  # older folders: none
-           "image_size": rec["image_size"], "camera": rec["camera"]}  # fmt: skip
+           "expert_aim": rec.get("expert_aim", "hand"), "image_size": rec["image_size"],
+           "camera": rec["camera"]}  # fmt: skip
     if got != want:
         raise ValueError(f"{demos}: recorded with {got}, this run asks for {want}; use another work folder")
 
@@ -156,7 +162,8 @@ def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = 
     demos = root / "demos"
     if not (demos / "meta" / "info.json").is_file():
         record_demos(cfg.tasks, cfg.episodes_per_task, demos, image_size=cfg.image_size, camera=cfg.camera,
-                     action_noise=cfg.action_noise, tail_steps=cfg.demo_tail_steps, progress=progress)  # fmt: skip
+                     action_noise=cfg.action_noise, tail_steps=cfg.demo_tail_steps, expert_aim=cfg.expert_aim,
+                     progress=progress)  # fmt: skip
     _check_demos(demos, cfg)
     spec = embodiment_spec(demos, cfg)
     episodes = [e for e in read_spec_episodes(spec) if isinstance(e, Episode)]

@@ -43,6 +43,30 @@ def test_expert_solves_reach():
             assert ok and env.steps < 100
 
 
+def test_fingertip_expert_puts_the_fingertips_not_the_hand_on_the_reach_goal():
+    """Reach's success is measured at the fingertips, 4.5 cm below the observed hand: the shipped expert ends with
+    them at the edge of the 5 cm radius, the fingertip-aimed one with them near the goal (the same layouts)."""
+    from omnisat_train.sim.demos import rollout_expert
+
+    final = {}
+    for aim in ("hand", "fingertips"):
+        with MetaWorldTask("reach-v3", image_size=16, max_steps=150, expert_aim=aim) as env:
+            dists = []
+            for seed in (0, 1):
+                _, ok = rollout_expert(env, seed, tail_steps=16)
+                assert ok
+                dists.append(env.goal_distance)
+            final[aim] = max(dists)
+    assert final["hand"] > 0.04 and final["fingertips"] < 0.03, final
+    with MetaWorldTask("push-v3", image_size=16, expert_aim="fingertips") as env:  # success at the puck: as shipped
+        env.reset(0)
+        with MetaWorldTask("push-v3", image_size=16) as stock:
+            stock.reset(0)
+            np.testing.assert_array_equal(env.expert_action(), stock.expert_action())
+    with pytest.raises(ValueError, match="expert_aim"):
+        MetaWorldTask("reach-v3", expert_aim="elbow")
+
+
 def test_demos_record_a_tail_after_success():
     from omnisat_train.sim.demos import rollout_expert
 
