@@ -19,7 +19,7 @@ VALIDATION_SEED_BASE = 500_000
 
 def validation_episodes(tasks: list[str], per_task: int, *, image_size: int = 64, camera: str = "corner",
                         max_steps: int = 200, tail_steps: int = 0,
-                        expert_aim: str = "hand") -> list[dict[str, Any]]:  # fmt: skip
+                        expert_aim: str = "fingertips") -> list[dict[str, Any]]:  # fmt: skip
     """Successful expert episodes on unseen seeds: ``{"task", "instruction", "images", "state", "actions"}``."""
     from omnisat_train.sim.demos import rollout_expert
     from omnisat_train.sim.metaworld import MetaWorldTask

@@ -39,7 +39,7 @@ def add_parser(sub: Any) -> None:
         q.add_argument("--action-noise", type=float, default=0.0, help="DART noise on the executed expert action")
         q.add_argument("--tail-steps", type=int, default=16,
                        help="expert steps recorded after each success (at least the 16-step training chunk)")
-        q.add_argument("--expert-aim", default="hand", choices=("hand", "fingertips"),
+        q.add_argument("--expert-aim", default="fingertips", choices=("hand", "fingertips"),
                        help="where the experts steer on reach: the hand (Meta-World's experts) or the fingertips, "
                        "where success is measured")  # fmt: skip
 

@@ -119,7 +119,7 @@ def record_demos(
     max_steps: int = 200,
     action_noise: float = 0.0,
     tail_steps: int = 16,
-    expert_aim: str = "hand",
+    expert_aim: str = "fingertips",
     progress: bool = True,
 ) -> DemoReport:
     """Record ``episodes_per_task`` successful expert episodes of each task into a LeRobot dataset at

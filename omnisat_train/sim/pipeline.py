@@ -51,10 +51,12 @@ class SimDataConfig:
     start all the way to the success and the final approach is trained (``omnisat_train.sim.demos``). 48 was
     measured too (``docs/closed_loop.md``, session 10): it stops a policy drifting past the reach goal, but at the
     same step budget reach did not move (0.78) and push / pick-place fell (0.92 -> 0.60, 0.76 -> 0.36)."""
-    expert_aim: str = "hand"
-    """Where the scripted experts steer (``omnisat_train.sim.metaworld.EXPERT_AIMS``): ``"hand"``, Meta-World's own
-    experts, or ``"fingertips"``, which on reach puts the fingertips' centre (where success is measured) on the goal
-    instead of the hand, 4.5 cm above them (``docs/closed_loop.md``, session 11)."""
+    expert_aim: str = "fingertips"
+    """Where the scripted experts steer (``omnisat_train.sim.metaworld.EXPERT_AIMS``): ``"fingertips"`` puts the
+    fingertips' centre, where reach's success is measured, on the goal; ``"hand"`` is Meta-World's own experts, which
+    put the hand 4.5 cm above the fingertips there and leave them 5 mm inside the success radius. Measured with the
+    same recipe, 800 steps: reach 0.44 (hand) -> 0.90 (fingertips) (``docs/closed_loop.md``, session 11). Push and
+    pick-place are measured at the object: the same expert either way."""
     keyframe_stride_steps: int = 4
     """Steps between training keyframes (every keyframe is one sample: the policy sees the current frame only)."""
     state_bins: int = 256
