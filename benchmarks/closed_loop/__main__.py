@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.common import RESULTS, RunInfo, pyplot, save_figure, write_results
+from omnisat_train.sim.metaworld import EXPERT_AIMS
 from omnisat_train.sim.pipeline import SimDataConfig
 
 
@@ -48,7 +49,7 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
                         "default: the recipe's, 0 without state tokens)")
     p.add_argument("--tail-steps", type=int, default=None,
                    help="expert steps recorded past each demonstration's first success (default: the chunk length)")
-    p.add_argument("--expert-aim", default=SimDataConfig.expert_aim, choices=("hand", "fingertips"),
+    p.add_argument("--expert-aim", default=SimDataConfig.expert_aim, choices=EXPERT_AIMS,
                    help="where the experts steer on reach: the hand (Meta-World's experts) or the fingertips, "
                         "where success is measured")
     p.add_argument("--recipe", default="metaworld_cpu", help="training recipe (metaworld_gpu on one GPU)")

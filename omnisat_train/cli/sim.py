@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from omnisat_train.cli.dataset import CLIError
+from omnisat_train.sim.metaworld import EXPERT_AIMS
+from omnisat_train.sim.pipeline import SimDataConfig
 
 
 def add_parser(sub: Any) -> None:
@@ -39,7 +41,7 @@ def add_parser(sub: Any) -> None:
         q.add_argument("--action-noise", type=float, default=0.0, help="DART noise on the executed expert action")
         q.add_argument("--tail-steps", type=int, default=16,
                        help="expert steps recorded after each success (at least the 16-step training chunk)")
-        q.add_argument("--expert-aim", default="fingertips", choices=("hand", "fingertips"),
+        q.add_argument("--expert-aim", default=SimDataConfig.expert_aim, choices=EXPERT_AIMS,
                        help="where the experts steer on reach: the hand (Meta-World's experts) or the fingertips, "
                        "where success is measured")  # fmt: skip
 
@@ -64,7 +66,7 @@ def demos(args: argparse.Namespace) -> int:
 
 def build(args: argparse.Namespace) -> int:
     _need_sim()
-    from omnisat_train.sim.pipeline import SimDataConfig, build_sim_data
+    from omnisat_train.sim.pipeline import build_sim_data
 
     cfg = SimDataConfig(tasks=tuple(args.tasks.split(",")), episodes_per_task=args.episodes,
                         action_noise=args.action_noise, use_images=not args.no_images, state_bins=args.state_bins,
