@@ -106,14 +106,16 @@ class CodeBPE:
         strings = symbols_to_strings(symbols, self.alphabet_size)
         encodings = self.tokenizer.encode_batch_fast(strings, add_special_tokens=False)
         ids = [e.ids for e in encodings]
-        # Symbols per row, from the flat id list (one numpy pass): cannot differ with a full base alphabet, and a
-        # loss would never be silent anyway.
+        # Symbols spelled by all the ids against those given: cannot differ with a full base alphabet, and a loss
+        # would never be silent anyway. BPE never adds a symbol, so equal totals mean every row is whole; the row
+        # is only looked for when they differ.
         counts = np.fromiter(map(len, ids), dtype=np.int64, count=len(ids))
         flat = np.fromiter(chain.from_iterable(ids), dtype=np.int64, count=int(counts.sum()))
-        row_of = np.repeat(np.arange(len(ids)), counts)
-        lengths = np.bincount(row_of, weights=self.token_lengths[flat], minlength=len(ids))
-        expected = (symbols >= 0).sum(1)
-        if (lengths != expected).any():
+        spelled = self.token_lengths[flat]
+        if int(spelled.sum()) != int(np.count_nonzero(symbols >= 0)):
+            row_of = np.repeat(np.arange(len(ids)), counts)
+            lengths = np.bincount(row_of, weights=spelled, minlength=len(ids))
+            expected = (symbols >= 0).sum(1)
             bad = int(np.argmax(lengths != expected))
             raise RuntimeError(f"BPE encode lost symbols in row {bad}: {lengths[bad]:.0f} != {expected[bad]}")
         return ids

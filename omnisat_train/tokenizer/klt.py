@@ -92,13 +92,19 @@ class ScalarKLT(nn.Module):
         xs = x.detach().cpu().numpy().astype(np.float64)
         if not np.isfinite(xs).all():
             raise ValueError("ScalarKLT.encode: non-finite input")
-        coef = (xs - self.mean.cpu().numpy()) @ self.basis.cpu().numpy()
-        half = self.num_symbols // 2
-        r = coef / self.step
-        # 0.5: round half to even (np.rint, as files saved before ``rounding`` existed); below: a dead zone.
-        q = np.rint(r) if self.rounding == 0.5 else np.sign(r) * np.floor(np.abs(r) + self.rounding)
-        q = np.clip(q + half, 0, self.num_symbols - 1).astype(np.int64)
-        return torch.from_numpy(q).to(x.device)
+        xs -= self.mean.cpu().numpy()
+        r = xs @ self.basis.cpu().numpy()
+        r /= self.step
+        # 0.5: round half to even (np.rint, as files saved before ``rounding`` existed); below: a dead zone. In place
+        # throughout: the temporaries were a third of the quantizer's time.
+        if self.rounding == 0.5:
+            q = np.rint(r, out=r)
+        else:
+            sign = np.sign(r)
+            q = np.floor(np.abs(r, out=r) + self.rounding, out=r)
+            q *= sign
+        q += self.num_symbols // 2
+        return torch.from_numpy(np.clip(q, 0, self.num_symbols - 1, out=q).astype(np.int64)).to(x.device)
 
     def decode(self, codes: torch.Tensor) -> torch.Tensor:
         """Codes ``[M, l]`` with ``l <= dim`` (-1 = missing: contributes 0) -> items ``[M, dim]`` (float32)."""

@@ -104,6 +104,10 @@ class CodeStream:
         self._run_len = np.array([n for _, n, _ in self.runs])
         self._run_j = np.concatenate([np.arange(n) for _, n, _ in self.runs])[None]
         zero = np.concatenate([np.full(n, -1 if z is None else z) for _, n, z in self.runs])
+        self._zero_at = zero[None]  # -1 where the DoF cannot end early: no symbol equals it, so it is never a tail
+        self._run_stop = np.repeat([s + n for s, n, _ in self.runs], self._run_len)  # the DoF's end, per position
+        self._run_first = self._run_j[0] == 0
+        self._positions = np.arange(self.length, dtype=np.int32)[None]
         self._zero_symbols, self._zero_slot = np.unique(zero, return_inverse=True)
         self.run_end = np.full(self.length, -1, dtype=np.int64)  # for the grammar: where an end-of-DoF jumps to
         for start, n, zero in self.runs:
@@ -116,20 +120,24 @@ class CodeStream:
         sym = codes + self.lo[None]
         if self.eod is None:
             return sym
-        keep = np.ones(sym.shape, dtype=bool)
-        for start, n, zero in self.runs:
-            if zero is None:
-                continue
-            nonzero = sym[:, start : start + n] != zero
-            # Codes up to the last non-zero one stay; the zero run after it becomes one end-of-DoF symbol.
-            kept = np.where(nonzero.any(1), n - nonzero[:, ::-1].argmax(1), 0)
-            keep[:, start : start + n] = np.arange(n)[None] <= kept[:, None]
-            short = np.flatnonzero(kept < n)
-            sym[short, start + kept[short]] = self.eod
-        out = np.full(sym.shape, -1, dtype=np.int64)
-        rows, _ = np.nonzero(keep)
-        out[rows, np.cumsum(keep, axis=1)[keep] - 1] = sym[keep]  # each row's kept symbols moved to its front
-        return out
+        # Per position: the DoF's non-zero codes at or after it (a reversed cumulative sum, less the one past the
+        # DoF's end), every row and DoF at once. Where none are left the DoF's zero tail starts: its first position
+        # becomes the end-of-DoF symbol and the rest is dropped. A DoF that cannot end early never has a tail.
+        nonzero = sym != self._zero_at
+        after = np.zeros((len(sym), self.length + 1), dtype=np.int32)
+        after[:, :-1] = np.cumsum(nonzero[:, ::-1], axis=1, dtype=np.int32)[:, ::-1]
+        tail = after[:, :-1] == after[:, self._run_stop]
+        tail_starts = tail.copy()
+        tail_starts[:, 1:] &= ~tail[:, :-1] | self._run_first[1:]
+        keep = ~tail | tail_starts
+        # Each row's kept symbols moved to its front (a kept symbol's place less the dropped ones before it), the
+        # dropped ones to a spare last column: one scatter into the flat [B, S + 1] output.
+        width = self.length + 1
+        dest = np.where(keep, self._positions - np.cumsum(~keep, axis=1, dtype=np.int32), self.length)
+        dest = dest + np.arange(len(sym), dtype=np.intp)[:, None] * width  # intp: B * (S + 1) may pass 2**31
+        out = np.full((len(sym), width), -1, dtype=np.int64)
+        out.ravel()[dest.ravel()] = np.where(tail_starts, self.eod, sym).ravel()
+        return out[:, :-1]
 
     def _spelled_out(self, flat: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Read the BPE's symbols back to the stream: ``[B, S]`` symbols (-1 where a row ran out) and the symbols
