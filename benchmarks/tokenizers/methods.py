@@ -272,6 +272,9 @@ def run_omnisat_grid(
     return out
 
 
+THROUGHPUT_REPEATS = 7  # best of 7 batches: identical configs varied by up to 1.4x with best of 3 (round 5)
+
+
 def throughput_run(data: dict) -> list[dict]:
     """Encode/decode rates of FAST and OmniSAT back to back in one process, in the user's default environment
     (torch's and OpenBLAS's default thread counts: run it alone, ``--sweeps throughput``, which leaves torch's
@@ -294,23 +297,27 @@ def throughput_run(data: dict) -> list[dict]:
     for label, kind, cfg in baseline_grid(False, data["T"]):
         if label in ("FAST s10 v2048", "FAST-dofmajor s10 v2048"):
             tok = fit_baseline(kind, data["name"], data["train_chunks"], data["layout"], cfg)
-            out.append(measure(data, f"{label} (throughput run)", cfg, tok, 0.0))
+            rec = measure(data, f"{label} (throughput run)", cfg, tok, 0.0)
+            out.append({**rec, **rates(data, tok, repeats=THROUGHPUT_REPEATS)})
     fast = _omnisat_fit_settings(50)
     batch = throughput_batch(data)
     for label, cfg in [("OmniSAT default", OmniSATConfig(**fast)), ("OmniSAT paper", preset("paper", **fast)),
                        ("OmniSAT N20 L8", OmniSATConfig(num_ctrl=20, residual_tol=None, **fast))]:  # fmt: skip
         tok, fit_s = fit_omnisat(data, cfg)
         rec = omnisat_record(data, f"{label} (throughput run)", cfg, tok, fit_s)
+        rec.update(rates(data, tok, omnisat=True, repeats=THROUGHPUT_REPEATS))
         out.append(rec)
         ids = tok.encode(batch, data["name"])
         try:
             threads.ENABLED = False
-            out.append({**rec, "method": f"{rec['method']} [limit off]", **rates(data, tok, omnisat=True)})
+            off = rates(data, tok, omnisat=True, repeats=THROUGHPUT_REPEATS)
+            out.append({**rec, "method": f"{rec['method']} [limit off]", **off})
             assert tok.encode(batch, data["name"]) == ids, "ids differ without the BLAS limit"
         finally:
             threads.ENABLED = True
         with threadpool_limits(1, "blas"):
-            out.append({**rec, "method": f"{rec['method']} [1 BLAS thread env]", **rates(data, tok, omnisat=True)})
+            one = rates(data, tok, omnisat=True, repeats=THROUGHPUT_REPEATS)
+            out.append({**rec, "method": f"{rec['method']} [1 BLAS thread env]", **one})
             assert tok.encode(batch, data["name"]) == ids, "ids differ under one BLAS thread"
     for r in out:
         print(
