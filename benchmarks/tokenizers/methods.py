@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import asdict
 from typing import Any
 
@@ -272,7 +274,18 @@ def run_omnisat_grid(
     return out
 
 
-THROUGHPUT_REPEATS = 7  # best of 7 batches: identical configs varied by up to 1.4x with best of 3 (round 5)
+THROUGHPUT_ROUNDS, THROUGHPUT_REPEATS = 4, 3  # rounds over the three modes in turn, batches per mode per round
+
+
+@contextmanager
+def _tokenizer_limit_off() -> Iterator[None]:
+    from omnisat_train.tokenizer import threads
+
+    threads.ENABLED = False
+    try:
+        yield
+    finally:
+        threads.ENABLED = True
 
 
 def throughput_run(data: dict) -> list[dict]:
@@ -284,13 +297,15 @@ def throughput_run(data: dict) -> list[dict]:
     decode, ``omnisat_train.tokenizer.threads``), ``[limit off]`` (that limit disabled: the environment's BLAS
     threads, what earlier versions did) and ``[1 BLAS thread env]`` (the whole measurement under
     ``threadpool_limits(1, "blas")``, like ``OPENBLAS_NUM_THREADS=1``). The ids of the three are asserted equal.
+    The modes take turns (``THROUGHPUT_ROUNDS`` rounds of ``THROUGHPUT_REPEATS`` batches each; a row is its best
+    batch and the median of its rounds' medians): measured one after the other, whichever came first ran next to
+    the fit's still-spinning threads, and identical configs differed by up to 1.4x (round 5).
     OmniSAT is fitted briefly (50 steps): the rates depend on the configuration and on the token counts, which
     the short fit gets close to (the records carry their own tokens and MAE)."""
     from threadpoolctl import threadpool_limits
 
     from benchmarks.tokenizers.data import throughput_batch
     from benchmarks.tokenizers.measure import rates
-    from omnisat_train.tokenizer import threads
     from omnisat_train.tokenizer.config import OmniSATConfig, preset
 
     out = []
@@ -298,27 +313,25 @@ def throughput_run(data: dict) -> list[dict]:
         if label in ("FAST s10 v2048", "FAST-dofmajor s10 v2048"):
             tok = fit_baseline(kind, data["name"], data["train_chunks"], data["layout"], cfg)
             rec = measure(data, f"{label} (throughput run)", cfg, tok, 0.0)
-            out.append({**rec, **rates(data, tok, repeats=THROUGHPUT_REPEATS)})
+            out.append({**rec, **rates(data, tok, repeats=THROUGHPUT_ROUNDS * THROUGHPUT_REPEATS)})
     fast = _omnisat_fit_settings(50)
     batch = throughput_batch(data)
+    modes = {"": nullcontext, " [limit off]": _tokenizer_limit_off,
+             " [1 BLAS thread env]": lambda: threadpool_limits(1, "blas")}  # fmt: skip
     for label, cfg in [("OmniSAT default", OmniSATConfig(**fast)), ("OmniSAT paper", preset("paper", **fast)),
                        ("OmniSAT N20 L8", OmniSATConfig(num_ctrl=20, residual_tol=None, **fast))]:  # fmt: skip
         tok, fit_s = fit_omnisat(data, cfg)
         rec = omnisat_record(data, f"{label} (throughput run)", cfg, tok, fit_s)
-        rec.update(rates(data, tok, omnisat=True, repeats=THROUGHPUT_REPEATS))
-        out.append(rec)
         ids = tok.encode(batch, data["name"])
-        try:
-            threads.ENABLED = False
-            off = rates(data, tok, omnisat=True, repeats=THROUGHPUT_REPEATS)
-            out.append({**rec, "method": f"{rec['method']} [limit off]", **off})
-            assert tok.encode(batch, data["name"]) == ids, "ids differ without the BLAS limit"
-        finally:
-            threads.ENABLED = True
-        with threadpool_limits(1, "blas"):
-            one = rates(data, tok, omnisat=True, repeats=THROUGHPUT_REPEATS)
-            out.append({**rec, "method": f"{rec['method']} [1 BLAS thread env]", **one})
-            assert tok.encode(batch, data["name"]) == ids, "ids differ under one BLAS thread"
+        rounds: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
+        for _ in range(THROUGHPUT_ROUNDS):
+            for mode, limit in modes.items():
+                with limit():
+                    rounds[mode].append(rates(data, tok, omnisat=True, repeats=THROUGHPUT_REPEATS))
+                    assert tok.encode(batch, data["name"]) == ids, f"ids differ{mode}"
+        for mode, rs in rounds.items():
+            merged = {k: (max if k.endswith("_per_s") else np.median)([r[k] for r in rs]) for k in rs[0]}
+            out.append({**rec, "method": rec["method"] + mode, **{k: float(v) for k, v in merged.items()}})
     for r in out:
         print(
             f"  {r['method']}: encode {r['encode_chunks_per_s']:.0f}/s, decode {r['decode_chunks_per_s']:.0f}/s"
