@@ -90,6 +90,39 @@ def _table(cells: list[Any], bc: dict[str, float] | None, tasks: list[str]) -> s
     return "\n".join(rows)
 
 
+def seed_summary(cells: list[Any], tasks: list[str]) -> list[dict[str, Any]]:
+    """Per tokenizer trained with more than one seed, per checkpoint step they share: each task's mean success over
+    the seeds with its range, and the mean training seconds (``seed_summary`` in the JSON, a table in the md)."""
+    by_tok: dict[str, list[Any]] = {}
+    for c in cells:
+        by_tok.setdefault(c.tokenizer, []).append(c)
+    out = []
+    for tok, cs in by_tok.items():
+        if len(cs) < 2:
+            continue
+        for step in sorted(set.intersection(*(set(c.steps) for c in cs))):
+            at = [c.steps.index(step) for c in cs]
+            succ = {t: [c.success[i][t] for c, i in zip(cs, at)] for t in tasks}
+            out.append({"tokenizer": tok, "step": step, "seeds": [c.seed for c in cs],
+                        "train_seconds": float(np.mean([c.train_seconds[i] for c, i in zip(cs, at)])),
+                        "mean": {t: float(np.mean(v)) for t, v in succ.items()},
+                        "min": {t: float(min(v)) for t, v in succ.items()},
+                        "max": {t: float(max(v)) for t, v in succ.items()}})  # fmt: skip
+    return out
+
+
+def _seed_table(summary: list[dict[str, Any]], tasks: list[str]) -> str:
+    if not summary:
+        return ""
+    rows = ["", "", "Over training seeds: mean success per task (lowest - highest seed), mean training seconds:", "",
+            "| policy | seeds | steps | train s | " + " | ".join(tasks) + " | mean |", "|" + "---|" * (len(tasks) + 5)]
+    for r in summary:
+        rows.append(f"| {r['tokenizer']} | {len(r['seeds'])} | {r['step']} | {r['train_seconds']:.0f} | "
+                    + " | ".join(f"{r['mean'][t]:.2f} ({r['min'][t]:.2f}-{r['max'][t]:.2f})" for t in tasks)
+                    + f" | {np.mean(list(r['mean'].values())):.2f} |")  # fmt: skip
+    return "\n".join(rows)
+
+
 def _diagnose(a: argparse.Namespace, cells: list[Any], work: Path, data_cfg: Any, bc: Any,
               tasks: list[str]) -> tuple[dict[str, dict[str, float]], dict[str, dict[str, dict[str, float]]]]:  # fmt: skip
     """Open-loop chunk error on unseen expert episodes (each final token policy, the BC baseline, a constant),
@@ -259,12 +292,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "steps": a.steps,
         "state_jitter": a.state_jitter,
         "cells": [dataclasses.asdict(c) for c in cells],
+        "seed_summary": seed_summary(cells, tasks),
         "bc": bc,
         "open_loop_mae": open_loop,
         "open_loop_tails": tails,
         "seconds": round(time.perf_counter() - t0, 1),
     }
-    table = _table(cells, bc, tasks) + _failures_table(cells, tasks)
+    table = _table(cells, bc, tasks) + _seed_table(result["seed_summary"], tasks) + _failures_table(cells, tasks)
     table += _mae_table(open_loop, tasks) + _tails_table(tails, tasks) if open_loop else ""
     write_results(out, name, result, table)
     _plot(cells, tasks, out / f"{name}_success.png")

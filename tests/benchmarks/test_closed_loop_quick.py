@@ -90,3 +90,23 @@ def test_error_tails_show_what_a_mean_hides():
     tails = error_tails({"even": even, "rare": rare})
     assert tails["even"] == {"p90": pytest.approx(0.05), "p99": pytest.approx(0.05), "gross": 0.0}
     assert tails["rare"]["gross"] == pytest.approx(0.1) and tails["rare"]["p99"] == pytest.approx(0.5)
+
+
+def test_seed_summary_averages_the_checkpoints_seeds_share():
+    from benchmarks.closed_loop.__main__ import _seed_table, seed_summary
+    from benchmarks.closed_loop.run import CellResult
+
+    def cell(tok, seed, steps, reach):
+        return CellResult(tokenizer=tok, seed=seed, steps=steps, train_seconds=[100.0 * s for s in steps],
+                          success=[{"reach-v3": r} for r in reach])  # fmt: skip
+
+    cells = [cell("omnisat", 0, [800, 1600], [0.5, 1.0]), cell("omnisat", 1, [800, 1600], [0.7, 0.9]),
+             cell("omnisat", 2, [800], [0.6]), cell("fast", 0, [800], [0.2])]  # fmt: skip
+    summary = seed_summary(cells, ["reach-v3"])
+    # One row per step all three omnisat seeds reached (seed 2 stopped at 800); a single-seed tokenizer gets none.
+    assert [(r["tokenizer"], r["step"], r["seeds"]) for r in summary] == [("omnisat", 800, [0, 1, 2])]
+    (row,) = summary
+    assert row["mean"]["reach-v3"] == pytest.approx(0.6) and (row["min"]["reach-v3"], row["max"]["reach-v3"]) == (0.5, 0.7)
+    assert row["train_seconds"] == pytest.approx(80000.0)
+    assert "| omnisat | 3 | 800 | 80000 | 0.60 (0.50-0.70) | 0.60 |" in _seed_table(summary, ["reach-v3"])
+    assert _seed_table([], ["reach-v3"]) == ""
