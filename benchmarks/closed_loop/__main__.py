@@ -8,7 +8,8 @@ For each tokenizer (and seed): build the shards (cached under ``--work``), train
 ``--steps`` with a checkpoint every ``--every`` steps, run every checkpoint in closed loop on ``--eval-episodes``
 unseen seeded layouts per task; plus the calibration baseline (an MLP behaviour-cloning policy on the same
 observations, ``bc.py``). Writes ``closed_loop.{json,md}`` and ``closed_loop_success.png`` (success vs training
-wall-clock per task and tokenizer) to ``--out``, and the last checkpoint's rollout GIFs to ``--out/<name>_videos``.
+wall-clock per task and tokenizer) to ``--out``, and each checkpoint's rollout GIFs to
+``--out/<name>_videos/<tokenizer>`` (``.../<tokenizer>/seed<k>`` with several seeds).
 """
 
 from __future__ import annotations
@@ -257,9 +258,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     # One set of environments for every evaluation of the benchmark (each is ~115 MB; building one takes ~2-3 s).
     pool = EnvPool()
     with threadpool_limits(1, "blas"):  # numpy's BLAS threads fight torch's on small machines
+        seeds = [int(s) for s in a.seeds.split(",")]
         for tok in a.tokenizers.split(","):
             artifacts = build_sim_data(work, data_cfg, tokenizer=tok, progress=not a.quick)
-            for seed in (int(s) for s in a.seeds.split(",")):
+            for seed in seeds:
                 # A finished cell is reused: the work folder fixes the data, the key everything else.
                 key = _cell_key(tok, seed, a, data_cfg, loop_cfg)
                 done = work / "cells" / f"{key}.json"
@@ -267,7 +269,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     cells.append(CellResult(**json.loads(done.read_text())))
                     continue
                 cells.append(run_cell(artifacts, loop_cfg, tokenizer=tok, seed=seed, steps=a.steps, every=a.every,
-                                      run_root=work / "runs", quick=a.quick, video_dir=videos / tok,
+                                      run_root=work / "runs", quick=a.quick,
+                                      # a folder per seed when there are several (their GIFs share names)
+                                      video_dir=videos / tok / f"seed{seed}" if len(seeds) > 1 else videos / tok,
                                       recipe_name=a.recipe, device=a.device, pool=pool, run_name=key,
                                       state_jitter=a.state_jitter))  # fmt: skip
                 atomic_write_json(done, dataclasses.asdict(cells[-1]))
