@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager, nullcontext
+from contextlib import nullcontext
 from dataclasses import asdict
 from typing import Any
 
@@ -277,17 +276,6 @@ def run_omnisat_grid(
 THROUGHPUT_ROUNDS, THROUGHPUT_REPEATS = 4, 3  # rounds over the three modes in turn, batches per mode per round
 
 
-@contextmanager
-def _tokenizer_limit_off() -> Iterator[None]:
-    from omnisat_train.tokenizer import threads
-
-    threads.ENABLED = False
-    try:
-        yield
-    finally:
-        threads.ENABLED = True
-
-
 def throughput_run(data: dict) -> list[dict]:
     """Encode/decode rates of FAST and OmniSAT back to back in one process, in the user's default environment
     (torch's and OpenBLAS's default thread counts: run it alone, ``--sweeps throughput``, which leaves torch's
@@ -306,6 +294,7 @@ def throughput_run(data: dict) -> list[dict]:
 
     from benchmarks.tokenizers.data import throughput_batch
     from benchmarks.tokenizers.measure import rates
+    from omnisat_train.tokenizer import threads
     from omnisat_train.tokenizer.config import OmniSATConfig, preset
 
     out = []
@@ -316,7 +305,7 @@ def throughput_run(data: dict) -> list[dict]:
             out.append({**rec, **rates(data, tok, repeats=THROUGHPUT_ROUNDS * THROUGHPUT_REPEATS)})
     fast = _omnisat_fit_settings(50)
     batch = throughput_batch(data)
-    modes = {"": nullcontext, " [limit off]": _tokenizer_limit_off,
+    modes = {"": nullcontext, " [limit off]": threads.limit_off,
              " [1 BLAS thread env]": lambda: threadpool_limits(1, "blas")}  # fmt: skip
     for label, cfg in [("OmniSAT default", OmniSATConfig(**fast)), ("OmniSAT paper", preset("paper", **fast)),
                        ("OmniSAT N20 L8", OmniSATConfig(num_ctrl=20, residual_tol=None, **fast))]:  # fmt: skip

@@ -255,9 +255,8 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
             b, n_dof, n_ctrl = ctrl.shape
             z = self.encoders[g](ctrl.reshape(b * n_dof, n_ctrl))
             codes = self.quantizers[g].encode(z).reshape(b, n_dof, -1).cpu().numpy()
-            where = stream.index[g].ravel()
-            if (np.diff(where) == 1).all():  # DoF-major: the group's codes are one slice of the stream
-                out[:, where[0] : where[-1] + 1] = codes.reshape(b, -1)
+            if stream.span[g] is not None:  # DoF-major: the group's codes are one slice of the stream
+                out[:, stream.span[g]] = codes.reshape(b, -1)
             else:
                 out[np.arange(b)[:, None, None], stream.index[g][None]] = codes
         return out

@@ -89,6 +89,11 @@ class CodeStream:
                 if gg == g:
                     m[j, lvl] = pos
             self.index[g] = m
+        # A group whose codes are one run of stream positions (DoF-major, in order): that slice, else None.
+        self.span: dict[str, slice | None] = {}
+        for g, m in self.index.items():
+            pos = m.ravel()
+            self.span[g] = slice(int(pos[0]), int(pos[-1]) + 1) if (np.diff(pos) == 1).all() else None
         # DoFs that may end early (end_of_dof): (first position, codes, zero symbol), in stream order. A DoF of one
         # code cannot get shorter.
         self.eod = alphabet_size - 1 if any(ends_early(g, config) for g in layout.groups) else None
@@ -109,10 +114,8 @@ class CodeStream:
         self._run_first = self._run_j[0] == 0
         self._positions = np.arange(self.length, dtype=np.int32)[None]
         self._zero_symbols, self._zero_slot = np.unique(zero, return_inverse=True)
-        self.run_end = np.full(self.length, -1, dtype=np.int64)  # for the grammar: where an end-of-DoF jumps to
-        for start, n, zero in self.runs:
-            if zero is not None:
-                self.run_end[start : start + n] = start + n
+        # For the grammar: where an end-of-DoF jumps to (the DoF's end; -1 where the DoF cannot end early).
+        self.run_end = np.where(zero >= 0, self._run_stop, -1).astype(np.int64)
 
     def symbols(self, codes: np.ndarray) -> np.ndarray:
         """Stream-ordered codes ``[B, S]`` -> the base symbols the BPE reads, ``[B, S]``: the stream's symbols, or

@@ -53,3 +53,15 @@ def one_blas_thread() -> Iterator[None]:
             yield
     finally:
         _local.depth = 0
+
+
+@contextmanager
+def limit_off() -> Iterator[None]:
+    """Turn :func:`one_blas_thread` off for the block (the environment's BLAS threads, as before it existed): what the
+    benchmarks compare the limit against."""
+    global ENABLED
+    ENABLED = False
+    try:
+        yield
+    finally:
+        ENABLED = True
