@@ -67,7 +67,10 @@ class TaskResult:
     chunk_latency_ms_p50: float
     """Wall time of one re-plan call (``infer_batch`` over the running episodes), median."""
     chunk_latency_ms_per_chunk: float
-    """The same divided by the chunks it produced: the amortized cost of a chunk."""
+    """Amortized cost of a chunk: the re-plan calls' total wall time over the chunks they produced. (Before
+    2026-12-23 the mean of each call's time per chunk, which weighs a call that re-plans one remaining episode as
+    much as a full batch, so it rose as a policy's episodes ended at different times.) For a comparison of
+    policies on the same observations see ``benchmarks/closed_loop/latency.py``."""
     tokens_per_chunk: float
     invalid_frac: float
     control_hz: float
@@ -168,7 +171,7 @@ def run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLoo
 
 def _run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLoopConfig, *,
               video_dir: Path | None, progress: bool, pool: EnvPool) -> TaskResult:  # fmt: skip
-    successes, lengths, latencies, per_chunk, tokens, invalid = [], [], [], [], [], []
+    successes, lengths, latencies, chunks, tokens, invalid = [], [], [], [], [], []
     closest_all: list[float] = []
     final_all: list[float] = []
     busy, steps_total, videos = 0.0, 0, []
@@ -191,7 +194,7 @@ def _run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLo
                 outs = policy.infer_batch([adapter(obs[i], envs[i].instruction) for i in need])
                 dt = time.perf_counter() - t1
                 latencies.append(dt * 1e3)
-                per_chunk.append(dt * 1e3 / len(need))
+                chunks.append(len(need))
                 for i, o in zip(need, outs):
                     k = min(cfg.execute_steps, len(o.actions))
                     plans[i] = list(np.asarray(o.actions[:k], dtype=np.float32))
@@ -223,7 +226,7 @@ def _run_task(policy: Any, task: str, adapter: ObservationAdapter, cfg: ClosedLo
     return TaskResult(
         task=task, episodes=len(successes), success_rate=float(np.mean(successes)), successes=successes,
         mean_episode_steps=float(np.mean(lengths)), chunk_latency_ms_p50=float(np.median(latencies)),
-        chunk_latency_ms_per_chunk=float(np.mean(per_chunk)), tokens_per_chunk=float(np.mean(tokens)),
+        chunk_latency_ms_per_chunk=float(np.sum(latencies) / np.sum(chunks)), tokens_per_chunk=float(np.mean(tokens)),
         invalid_frac=float(np.mean(invalid)), control_hz=steps_total / max(busy, 1e-9), closest=closest_all,
         final=final_all, videos=videos,
     )  # fmt: skip
