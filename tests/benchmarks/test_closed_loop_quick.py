@@ -54,6 +54,18 @@ def test_quick_benchmark_writes_results_and_logs_success(tmp_path):
     # The demos are a LeRobot dataset; the work folder is reused (the second tokenizer did not re-record).
     assert (tmp_path / "w" / "demos" / "meta" / "info.json").is_file()
 
+    # Both final policies decode the same observations, in turn: the side-by-side latency benchmark.
+    from benchmarks.closed_loop.latency import main as latency
+
+    lat = latency(["--work", str(tmp_path / "w"), "--tasks", "reach-v3", "--episodes", "1", "--stride", "8",
+                   "--batch-sizes", "1,2", "--rounds", "2", "--out", str(out)])  # fmt: skip
+    assert sorted((r["tokenizer"], r["batch"]) for r in lat["rows"]) == [("fast", 1), ("fast", 2), ("omnisat", 1),
+                                                                        ("omnisat", 2)]  # fmt: skip
+    for r in lat["rows"]:
+        assert r["ms_per_chunk"] > 0 and len(r["ms_per_chunk_rounds"]) == 2 and r["tokens_per_chunk"] > 0
+        assert r["step"] == 2 and 0.0 <= r["valid"] <= 1.0
+    assert lat["observations"] >= 2 and "| omnisat | 0 | 2 | 1 |" in (out / "closed_loop_latency.md").read_text()
+
     # The same checkpoint through the CLI: closed-loop eval (one short episode) writes its metrics next to it.
     from omnisat_train.cli import main as cli
 
