@@ -159,9 +159,7 @@ def _diagnose(a: argparse.Namespace, cells: list[Any], work: Path, data_cfg: Any
 
     for c in cells:
         if c.steps:
-            run = c.run_name or f"{c.tokenizer}_seed{c.seed}"  # cells cached before run_name was recorded
-            ckpt = work / "runs" / run / "checkpoints" / f"{c.steps[-1]:06d}"
-            measure(f"{c.tokenizer} s{c.seed}", Policy.from_pretrained(ckpt, device=a.device))
+            measure(f"{c.tokenizer} s{c.seed}", Policy.from_pretrained(c.last_checkpoint(work), device=a.device))
     if bc is not None:
         measure("MLP BC", bc)
     out["constant (median action)"] = constant_mae(np.concatenate([e.actions for e in train]), eps,

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.closed_loop.run import CellResult
 from benchmarks.common import RunInfo, write_results
 
 
@@ -87,9 +88,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         raise SystemExit(f"no cells under {work / 'cells'}")
     policies = {}
     for name in names:
-        cell = json.loads((work / "cells" / f"{name}.json").read_text())
-        ckpt = work / "runs" / (cell.get("run_name") or name) / "checkpoints" / f"{cell['steps'][-1]:06d}"
-        policies[name] = (cell, Policy.from_pretrained(ckpt, device=a.device))
+        cell = CellResult(**json.loads((work / "cells" / f"{name}.json").read_text()))
+        policies[name] = (cell, Policy.from_pretrained(cell.last_checkpoint(work), device=a.device))
     batches = [int(b) for b in a.batch_sizes.split(",")]
     with threadpool_limits(1, "blas"):  # as in the closed-loop evaluation
         obs = observations(a.tasks.split(","), a.episodes, a.stride)
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = []
     for (name, b), rs in runs.items():
         cell = policies[name][0]
-        rows.append({"cell": name, "tokenizer": cell["tokenizer"], "seed": cell["seed"], "step": cell["steps"][-1],
+        rows.append({"cell": name, "tokenizer": cell.tokenizer, "seed": cell.seed, "step": cell.steps[-1],
                      "batch": b, "ms_per_chunk": float(np.median([r["ms_per_chunk"] for r in rs])),
                      "ms_per_chunk_rounds": [round(r["ms_per_chunk"], 2) for r in rs],
                      "tokens_per_chunk": rs[0]["tokens_per_chunk"], "valid": rs[0]["valid"]})  # fmt: skip

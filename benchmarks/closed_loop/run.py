@@ -31,6 +31,11 @@ class CellResult:
     run_name: str = ""
     """The training run's folder under the work folder's ``runs/`` (its checkpoints)."""
 
+    def last_checkpoint(self, work: Path) -> Path:
+        """The last evaluated checkpoint under the benchmark's work folder ``work``."""
+        run = self.run_name or f"{self.tokenizer}_seed{self.seed}"  # cells cached before run_name was recorded
+        return work / "runs" / run / "checkpoints" / f"{self.steps[-1]:06d}"
+
 
 def recipe(artifacts: Any, *, tokenizer: str, seed: int, steps: int, every: int, run_root: Path, quick: bool,
            name: str = "metaworld_cpu", run_name: str | None = None, state_jitter: int | None = None):  # fmt: skip
