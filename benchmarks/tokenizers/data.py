@@ -20,6 +20,10 @@ DATASETS: dict[str, dict[str, Any]] = {
     "robosuite": {"sources": ["robosuite_panda", "robosuite_handover"], "T": 30, "stride": 10, "natural_T": 20},
     "puma": {"sources": ["puma_abb", "puma_kinova"], "T": 30, "stride": 10, "natural_T": 10},
     "myodm_wrist": {"sources": ["myodm_wrist"], "T": 30, "stride": 10, "natural_T": 50},
+    # Held out: chose no default or grid value (robosuite and PUMA did; MyoDM wrist is reported and chose nothing
+    # too). Adroit: human CyberGlove teleop, 28-D joint targets at 100 Hz; MyoDM hand: the wrist plus 23 finger joints.
+    "adroit_door": {"sources": ["adroit_door"], "T": 30, "stride": 10, "natural_T": 100},
+    "myodm_hand": {"sources": ["myodm_hand"], "T": 30, "stride": 10, "natural_T": 50},
     # smoke check only: 10-step episodes (no T = 30 window); 10 steps is the whole episode at 5 Hz
     "bridge": {"sources": ["bridge"], "T": 10, "stride": 2, "natural_T": 10},
 }

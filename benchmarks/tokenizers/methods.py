@@ -109,6 +109,8 @@ KLT_STEPS = (0.02, 0.035, 0.06, 0.1, 0.17, 0.3)
 KLT_NUM_CTRL = (12, 20, 30)
 #: The fine end of the default's family (N30, 1024 symbols, the spline's ridge at 1e-6): MAE 1e-2 to ~3e-3.
 FINE_STEPS = (0.012, 0.02, 0.035, 0.06)
+#: The coarse end of the same spline at 512 symbols (round 6).
+COARSE_STEPS = (0.06, 0.1, 0.17, 0.3)
 
 
 def klt_cfg(n: int | str, step: float, T: int, steps: int, symbols: int = 1024, vocab: int = 2048,
@@ -144,9 +146,13 @@ def klt_traj_grid(steps: int, T: int) -> list[tuple[str, Any]]:
     # ... and with a spline that can interpolate: at N = T = 30 the default ridge (1e-3) shrinks the chunk's
     # high-frequency part, a fit floor of 4e-3 on robosuite (round 5). The trajectory-space KLT does not need the
     # ridge's conditioning (it quantizes in the decoded trajectory's metric), so 1e-6 leaves only the rounding.
-    return grid + [(f"OmniSAT klt-traj N30 s{st:g} K1024 ridge1e-6",
-                    klt_cfg(30, st, T, steps, symbols=1024, space="trajectory", ridge=1e-6))
-                   for st in FINE_STEPS]  # fmt: skip
+    grid += [(f"OmniSAT klt-traj N30 s{st:g} K1024 ridge1e-6",
+              klt_cfg(30, st, T, steps, symbols=1024, space="trajectory", ridge=1e-6))
+             for st in FINE_STEPS]  # fmt: skip
+    # ... and the coarse end of that spline at the default's 512 symbols (round 6: the default is N = T, 1e-6).
+    return grid + [(f"OmniSAT klt-traj N30 s{st:g} ridge1e-6",
+                    klt_cfg(30, st, T, steps, symbols=512, space="trajectory", ridge=1e-6))
+                   for st in COARSE_STEPS]  # fmt: skip
 
 
 def _omnisat_fit_settings(steps: int) -> dict[str, Any]:

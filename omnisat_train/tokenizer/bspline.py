@@ -12,6 +12,13 @@ gripper, N = 30 segments, quantized a 10-step chunk to the zero code: gripper 0.
 gripper stays binary) and a horizon H < N is read back from that grid, so every segment holds a real value and a
 chunk decoded at its own length gets its steps back exactly (step h -> grid point round(h (N-1)/(H-1)) -> step h).
 Both are folded into the cached matrices: fitting and evaluating stay one matmul.
+
+A spline of degree >= 1 fitting fewer steps than it has control points (an N = T spline given a shorter chunk) is
+underdetermined, and the ridge alone then picks the control points between the steps: a small ridge leaves them
+free to swing, which a quantizer pays for. With ``smooth_short=True`` such a fit instead minimizes the curve's
+bending, ``(BᵀB + μ DᵀD + εI) c = Bᵀy`` with ``D`` the second differences of the control points (a P-spline's
+penalty, μ = :data:`SHORT_CURVATURE`): it still passes through the steps (test MAE below 1e-4 on robosuite and
+PUMA chunks of 5-25 steps, N = 30) and between them bends no more than it must.
 """
 
 from __future__ import annotations
@@ -85,22 +92,42 @@ def _projection(num_steps: int, num_ctrl: int, degree: int, ridge: float) -> np.
     return np.linalg.solve(chol.T, z)
 
 
+#: μ of the bending penalty of an underdetermined ``smooth_short`` fit (see the module docstring). 1e-4 fits the
+#: steps to < 1e-4 (normalized units) at 5-25 of 30; 1e-2 let 20-step chunks off by 2e-3.
+SHORT_CURVATURE = 1e-4
+
+
+@lru_cache(maxsize=256)
+def _smooth_projection(num_steps: int, num_ctrl: int, degree: int) -> np.ndarray:
+    """``[N, T]`` projection of the bending-penalized fit of ``T < N`` steps (cached per key)."""
+    b = basis_matrix(num_steps, num_ctrl, degree)
+    d2 = np.diff(np.eye(num_ctrl), n=2, axis=0)
+    gram = b.T @ b + SHORT_CURVATURE * d2.T @ d2 + 1e-9 * np.eye(num_ctrl)
+    chol = np.linalg.cholesky(gram)
+    return np.linalg.solve(chol.T, np.linalg.solve(chol, b.T))
+
+
 class BSpline:
     """One spline family (N control points, degree p, ridge λ); batched over chunks and DoFs, CPU or GPU."""
 
     def __init__(
-        self, num_ctrl: int, degree: int, ridge: float = 1e-3, *, resample_short: bool = False
-    ) -> None:
+        self, num_ctrl: int, degree: int, ridge: float = 1e-3, *, resample_short: bool = False,
+        smooth_short: bool = False,
+    ) -> None:  # fmt: skip
         clamped_uniform_knots(num_ctrl, degree)  # validates
         if ridge < 0:
             raise ValueError(f"ridge must be >= 0, got {ridge}")
         self.num_ctrl, self.degree, self.ridge = int(num_ctrl), int(degree), float(ridge)
         # Only a piecewise-constant spline has segments a short chunk can leave empty (see the module docstring).
         self.resample_short = bool(resample_short) and self.degree == 0
+        # A degree-0 spline has no bending to penalize (it resamples instead).
+        self.smooth_short = bool(smooth_short) and self.degree >= 1
         self._cache: dict[tuple, torch.Tensor] = {}
 
     def __repr__(self) -> str:
-        extra = ", resample_short=True" if self.resample_short else ""
+        extra = (", resample_short=True" if self.resample_short else "") + (
+            ", smooth_short=True" if self.smooth_short else ""
+        )
         return f"BSpline(num_ctrl={self.num_ctrl}, degree={self.degree}, ridge={self.ridge}{extra})"
 
     def _on_grid(self, steps: int) -> bool:
@@ -122,6 +149,8 @@ class BSpline:
             select = np.zeros((n, steps))
             select[np.arange(n), grid_index(steps, n)] = 1.0
             return _projection(n, n, self.degree, self.ridge) @ select
+        if self.smooth_short and steps < self.num_ctrl:
+            return _smooth_projection(steps, self.num_ctrl, self.degree)
         if self.ridge == 0 and steps < self.num_ctrl:
             raise ValueError(f"T={steps} < N={self.num_ctrl} control points needs ridge > 0")
         return _projection(steps, self.num_ctrl, self.degree, self.ridge)

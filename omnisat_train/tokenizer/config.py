@@ -46,7 +46,7 @@ DEFAULT_EPOCHS = 2.0
 
 #: Fields added after format 1, with the value that reproduces the behaviour before they existed: left out of
 #: :meth:`OmniSATConfig.to_dict` (and the content hash) while they hold it, filled in when a saved file lacks them.
-LEGACY_FIELDS: dict[str, Any] = {"end_of_dof": False}
+LEGACY_FIELDS: dict[str, Any] = {"end_of_dof": False, "short_fit": "ridge"}
 GROUP_LEGACY_FIELDS: dict[str, Any] = {"scalar_step": None, "klt_space": "control", "scalar_rounding": 0.5}
 
 
@@ -59,14 +59,15 @@ def _paper_groups() -> dict[str, GroupConfig]:
     }
 
 
-#: The default quantizer of a continuous group: 20 control points, KLT, step 0.1 (normalized units), 512 symbols.
-#: Chosen on robosuite and PUMA (held-out episodes; MyoDM wrist only reported): N12 leaves PUMA's real-robot motion
-#: a fit floor of 3.6e-2 (N20: 1.4e-2); step 0.1 lands near the error of FAST at scale 10 (robosuite 1.9e-2, PUMA
-#: 2.3e-2); 512 symbols leave the 2048 vocabulary ~5% fewer tokens than 1024 at equal error (docs/tokenizer.md).
-#: The KLT orthonormal in the trajectory's space (round 3): robosuite 13% fewer tokens at the same error.
-#: A dead zone (rounding offset 0.4, round 5): 1-4% fewer tokens at the same error on robosuite and PUMA.
+#: The default quantizer of a continuous group: one control point per fitted step, KLT, step 0.1 (normalized
+#: units), 512 symbols. Chosen on robosuite and PUMA (held-out episodes; MyoDM wrist, Adroit door and MyoDM hand
+#: only reported): step 0.1 lands near the error of FAST at scale 10; 512 symbols leave the 2048 vocabulary ~5%
+#: fewer tokens than 1024 at equal error (docs/tokenizer.md). The KLT orthonormal in the trajectory's space
+#: (round 3): robosuite 13% fewer tokens at the same error. A dead zone (rounding offset 0.4, round 5): 1-4% fewer
+#: tokens at the same error. N = T with the ridge at 1e-6 (round 6): no fit floor, so the rounding alone sets the
+#: error on any data; N = 20 had left Adroit's 100 Hz hand joints a floor of 6.7e-2 that no step could go below.
 DEFAULT_CONTINUOUS = GroupConfig(
-    codebook_size=512, degree=3, num_ctrl=20, scalar_step=0.1, klt_space="trajectory", scalar_rounding=0.4
+    codebook_size=512, degree=3, num_ctrl="chunk_len", scalar_step=0.1, klt_space="trajectory", scalar_rounding=0.4
 )
 
 
@@ -89,8 +90,17 @@ class OmniSATConfig:
     num_ctrl: int = 12
     """B-spline control points N per DoF (the codeword dimension). 12 lowers the fit floor below N=8's at the same
     token count (robosuite 1.4e-2 vs 2.2e-2, MyoDM wrist 1.9e-3 vs 5.0e-3)."""
-    ridge: float = 1e-3
-    """Ridge λ of the least-squares spline fit."""
+    ridge: float = 1e-6
+    """Ridge λ of the least-squares spline fit. 1e-6 (round 6) leaves an N = T spline free to interpolate, so the
+    default's trajectory-space KLT sees every detail of the chunk and the rounding alone decides what is kept;
+    1e-3 (the paper and tiny presets, and every file saved before round 6) shrinks the chunk's high-frequency
+    part, a fit floor of 2.4e-2 on Adroit's hand joints at N = T = 30. Where N < T the two fit alike."""
+    short_fit: Literal["ridge", "curvature"] = "curvature"
+    """How a spline of degree >= 1 fits a chunk shorter than its control points (T < N, e.g. a 10-step chunk for
+    the default's N = 30): ``"curvature"`` passes through the steps with the least bending between them (a
+    P-spline's second-difference penalty, ``bspline.py``); ``"ridge"`` (files saved before round 6) lets
+    :attr:`ridge` choose, which at the default's 1e-6 swings between the steps: robosuite, default fitted at
+    T = 30, 10-step chunks: 13.3 tokens at MAE 1.3e-2 with ``"curvature"``, 29.5 at 2.7e-2 with ``"ridge"``."""
     resample_short: bool = True
     """A degree-0 group fits a chunk of T < N steps on its own N-step grid (each grid point takes the nearest step)
     and reads a horizon H < N back from it, so every T >= 2 decodes its steps back. False is the plain ridge fit of
@@ -189,7 +199,8 @@ class OmniSATConfig:
         """The group's settings resolved: ``num_ctrl`` an int, ``num_levels`` the codes per DoF (the control points
         for a ``scalar_step`` group)."""
         g = self.groups.get(name, self.default_group)
-        n = self.chunk_len if g.num_ctrl == "chunk_len" else g.num_ctrl or self.num_ctrl
+        # "chunk_len": one control point per fitted step, but at least the degree + 1 a B-spline needs.
+        n = max(self.chunk_len, g.degree + 1) if g.num_ctrl == "chunk_len" else g.num_ctrl or self.num_ctrl
         levels = n if g.scalar_step is not None else g.num_levels or self.num_levels
         return dataclasses.replace(g, num_ctrl=n, num_levels=levels)
 
@@ -234,6 +245,8 @@ class OmniSATConfig:
             raise ValueError(f"residual_tol must be > 0 or None, got {self.residual_tol}")
         if not 0 <= self.layer_dropout < 1:
             raise ValueError(f"layer_dropout must be in [0, 1), got {self.layer_dropout}")
+        if self.short_fit not in ("ridge", "curvature"):
+            raise ValueError(f"short_fit must be 'ridge' or 'curvature', got {self.short_fit!r}")
         if self.chunk_len < 2 or any(t < 2 for t in self.extra_chunk_lens):
             raise ValueError("chunk lengths must be >= 2")
 
@@ -274,6 +287,7 @@ PRESETS: dict[str, OmniSATConfig] = {
     "default": OmniSATConfig(),
     "paper": OmniSATConfig(
         num_ctrl=8,
+        ridge=1e-3,
         groups=_paper_groups(),
         default_group=GroupConfig(),
         num_levels=8,
@@ -288,6 +302,7 @@ PRESETS: dict[str, OmniSATConfig] = {
         groups=_paper_groups(),
         default_group=GroupConfig(),
         residual_tol=None,
+        ridge=1e-3,
         num_ctrl=6,
         num_levels=4,
         steps=30,

@@ -94,8 +94,9 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
         for g in self.group_names:
             gc = config.group(g)
             self.splines[g] = BSpline(
-                gc.num_ctrl, gc.degree, config.ridge, resample_short=config.resample_short
-            )
+                gc.num_ctrl, gc.degree, config.ridge, resample_short=config.resample_short,
+                smooth_short=config.short_fit == "curvature",
+            )  # fmt: skip
             quantizers[g] = (
                 ScalarKLT(gc.num_ctrl, gc.codebook_size, gc.scalar_step, rounding=gc.scalar_rounding, metric=(
                     self.splines[g].gram(config.chunk_len) if gc.klt_space == "trajectory" else None))

@@ -198,3 +198,32 @@ def test_fit_report_records_the_budget(panda_episodes, monkeypatch):
     assert rep["steps"] == fit_budget(cfg, rep["fit_windows"])[0] >= 3
     assert rep["budget"].startswith("0.5 epochs") and rep["epochs"] > 0
     assert len(rep["loss_history"]) >= 1
+
+
+def test_default_spline_is_n_equals_t_and_fits_short_chunks_smoothly(panda_episodes, panda_chunks):
+    """The default (round 6): one control point per fitted step and ridge 1e-6, so a 30-step chunk has no fit floor;
+    a 10-step chunk is fitted with the least bending (``short_fit="curvature"``), which codes it in fewer tokens and
+    at a lower error than letting the tiny ridge choose the control points between its steps. Files saved before
+    the field keep their dict and load with the earlier fit."""
+    cfg = dataclasses.replace(preset("default"), steps=50, batch_size=1024, bpe_train_chunks=4000, val_fraction=0.0)
+    lay = ActionLayout.single_arm(7)
+    tok = OmniSATTokenizer.fit(panda_episodes, lay, cfg, embodiment="panda", progress=False)
+    ridge = OmniSATTokenizer.fit(panda_episodes, lay, dataclasses.replace(cfg, short_fit="ridge"), embodiment="panda",
+                                 progress=False)  # fmt: skip
+    assert tok.splines["position"].num_ctrl == 30 and tok.config.ridge == 1e-6
+    scale = np.abs(panda_chunks).mean()
+    out = {}
+    for name, t in (("curvature", tok), ("ridge", ridge)):
+        for steps in (10, 30):
+            x = panda_chunks[:, :steps]
+            ids = t.encode(x, "panda")
+            mae = float(np.abs(t.decode(ids, steps, "panda") - x)[..., :6].mean() / scale)
+            out[name, steps] = (np.mean([len(i) for i in ids]), mae)
+    assert out["curvature", 30] == out["ridge", 30]  # T = N: the same fit
+    (tok_c, mae_c), (tok_r, mae_r) = out["curvature", 10], out["ridge", 10]
+    assert tok_c < 0.8 * tok_r and mae_c < mae_r, out
+    assert "short_fit" not in ridge.config.to_dict() and tok.config.to_dict()["short_fit"] == "curvature"
+    legacy = {k: v for k, v in tok.config.to_dict().items() if k != "short_fit"}
+    assert OmniSATConfig.from_dict(legacy).short_fit == "ridge"
+    with pytest.raises(ValueError, match="short_fit"):
+        dataclasses.replace(cfg, short_fit="spline")

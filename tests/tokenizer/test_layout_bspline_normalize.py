@@ -127,3 +127,19 @@ def test_bspline_degree0_short_chunks_go_through_the_grid():
     y = torch.from_numpy(np.sign(rng.standard_normal((2, 45, 1))))
     np.testing.assert_array_equal(s.fit(y), BSpline(30, 0, ridge=0.0).fit(y))  # T >= N: the plain fit
     assert not BSpline(8, 3, resample_short=True).resample_short  # only a piecewise-constant spline resamples
+
+
+def test_bspline_smooth_short_passes_through_the_steps_and_bends_least(panda_chunks):
+    """T < N steps of a cubic spline: the bending-penalized fit still passes through every step (normalized robosuite
+    chunks of 5-25 of 30 steps), and its control points bend far less than the free (tiny-ridge) fit's."""
+    y = (panda_chunks - panda_chunks.mean((0, 1))) / panda_chunks.std((0, 1))
+    smooth, free = BSpline(30, 3, ridge=1e-6, smooth_short=True), BSpline(30, 3, ridge=1e-6)
+    for t in (5, 10, 20, 25):
+        part = torch.from_numpy(y[:, :t].astype(np.float32))
+        c_s, c_f = smooth.fit(part), free.fit(part)
+        assert (smooth.evaluate(c_s, t) - part).abs().mean() < 1e-3
+        bend = lambda c: float((c[..., 2:] - 2 * c[..., 1:-1] + c[..., :-2]).pow(2).sum())  # noqa: E731
+        assert bend(c_s) < 0.5 * bend(c_f), t
+    full = torch.from_numpy(y.astype(np.float32))
+    np.testing.assert_array_equal(smooth.fit(full), free.fit(full))  # T >= N: the plain ridge fit
+    assert not BSpline(8, 0, smooth_short=True).smooth_short  # a step function resamples instead

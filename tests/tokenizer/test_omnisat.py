@@ -243,12 +243,16 @@ def test_config_round_trip():
     assert (cfg.num_ctrl, cfg.num_levels, cfg.residual_tol, cfg.encoder) == (8, 8, None, "mlp")
     assert (grip.num_ctrl, grip.num_levels, grip.codebook_size, grip.degree) == (8, 8, 64, 0)
     # The defaults picked from the benchmark (docs/tokenizer.md): position / rotation (and unlisted groups) KLT +
-    # scalar quantization at N20, step 0.1, 512 symbols; gripper unchanged (one segment per step, one level, RVQ);
-    # the fit budget in epochs.
+    # scalar quantization with one control point per fitted step (N = T, ridge 1e-6), step 0.1, 512 symbols;
+    # gripper unchanged (one segment per step, one level, RVQ); the fit budget in epochs.
     d = OmniSATConfig()
     for g in ("position", "rotation", "fingers"):
         gc = d.group(g)
-        assert (gc.num_ctrl, gc.num_levels, gc.codebook_size, gc.scalar_step, gc.degree) == (20, 20, 512, 0.1, 3)
+        assert (gc.num_ctrl, gc.num_levels, gc.codebook_size, gc.scalar_step, gc.degree) == (30, 30, 512, 0.1, 3)
+    assert d.ridge == 1e-6 and cfg.ridge == preset("tiny").ridge == 1e-3
+    # N follows the fitted chunk length, but a cubic spline needs at least 4 control points.
+    assert preset("default", chunk_len=16).group("position").num_ctrl == 16
+    assert preset("default", chunk_len=3).group("position").num_ctrl == 4
     assert (d.group("gripper").num_ctrl, d.group("gripper").num_levels) == (d.chunk_len, 1)
     assert (d.group("gripper").scalar_step, d.group("gripper").codebook_size, d.residual_tol) == (None, 64, 0.04)
     assert (d.steps, d.epochs) == (None, 2.0)
