@@ -102,7 +102,9 @@ def test_sigterm_then_resume_continues_exactly(smoke_dir, tmp_path, straight):
 #: The shrunk smoke run's loss trace, measured before the trainer redesign (the old loop.py) and pinned: the
 #: restructured trainer must train exactly the same batches to exactly the same losses. Re-pinned 2026-12-22 when
 #: the RVQ codeword search left BLAS (its fitted codes moved on near-ties; see omnisat_train/tokenizer/rvq.py).
-PINNED_TRACE = [10.166805744171143, 10.001461029052734, 9.730685234069824, 9.558356761932373]
+#: Re-pinned 2026-12-24 for ``short_fit="curvature"``: the smoke robot's 5-step chunks on a 6-control-point spline
+#: are now fitted with the least bending (with ``short_fit="ridge"`` the earlier trace comes back exactly).
+PINNED_TRACE = [10.166277408599854, 10.004873275756836, 9.769581317901611, 9.54523229598999]
 
 
 def test_the_smoke_trace_is_pinned(straight):
