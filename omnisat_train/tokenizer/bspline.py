@@ -82,10 +82,15 @@ def grid_index(num_steps: int, grid: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=256)
-def _projection(num_steps: int, num_ctrl: int, degree: int, ridge: float) -> np.ndarray:
-    """``[N, T]`` ridge projection via the Cholesky factor of ``BᵀB + λI`` (cached per key)."""
+def _projection(num_steps: int, num_ctrl: int, degree: int, ridge: float, bend: float = 0.0) -> np.ndarray:
+    """``[N, T]`` ridge projection via the Cholesky factor of ``BᵀB (+ μ DᵀD) + λI`` (cached per key); ``bend`` is
+    the μ of the second-difference penalty of an underdetermined ``smooth_short`` fit (0: none)."""
     b = basis_matrix(num_steps, num_ctrl, degree)
-    gram = b.T @ b + ridge * np.eye(num_ctrl)
+    gram = b.T @ b
+    if bend:
+        d2 = np.diff(np.eye(num_ctrl), n=2, axis=0)
+        gram = gram + bend * d2.T @ d2
+    gram = gram + ridge * np.eye(num_ctrl)
     chol = np.linalg.cholesky(gram)  # raises LinAlgError if not positive definite (ridge=0 and T < N)
     # Solve L Lᵀ X = Bᵀ by two triangular solves.
     z = np.linalg.solve(chol, b.T)
@@ -95,16 +100,6 @@ def _projection(num_steps: int, num_ctrl: int, degree: int, ridge: float) -> np.
 #: μ of the bending penalty of an underdetermined ``smooth_short`` fit (see the module docstring). 1e-4 fits the
 #: steps to < 1e-4 (normalized units) at 5-25 of 30; 1e-2 let 20-step chunks off by 2e-3.
 SHORT_CURVATURE = 1e-4
-
-
-@lru_cache(maxsize=256)
-def _smooth_projection(num_steps: int, num_ctrl: int, degree: int) -> np.ndarray:
-    """``[N, T]`` projection of the bending-penalized fit of ``T < N`` steps (cached per key)."""
-    b = basis_matrix(num_steps, num_ctrl, degree)
-    d2 = np.diff(np.eye(num_ctrl), n=2, axis=0)
-    gram = b.T @ b + SHORT_CURVATURE * d2.T @ d2 + 1e-9 * np.eye(num_ctrl)
-    chol = np.linalg.cholesky(gram)
-    return np.linalg.solve(chol.T, np.linalg.solve(chol, b.T))
 
 
 class BSpline:
@@ -150,7 +145,8 @@ class BSpline:
             select[np.arange(n), grid_index(steps, n)] = 1.0
             return _projection(n, n, self.degree, self.ridge) @ select
         if self.smooth_short and steps < self.num_ctrl:
-            return _smooth_projection(steps, self.num_ctrl, self.degree)
+            # The ridge only keeps the penalized Gram positive definite here (1e-9, whatever the config's).
+            return _projection(steps, self.num_ctrl, self.degree, 1e-9, SHORT_CURVATURE)
         if self.ridge == 0 and steps < self.num_ctrl:
             raise ValueError(f"T={steps} < N={self.num_ctrl} control points needs ridge > 0")
         return _projection(steps, self.num_ctrl, self.degree, self.ridge)
