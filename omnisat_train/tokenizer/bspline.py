@@ -1,7 +1,7 @@
 """Consistency encoding: any chunk length T -> a fixed number N of B-spline control points per DoF.
 
-Clamped uniform knots (the first/last knot repeated p+1 times, so the curve starts and ends at the first/last
-control point), basis evaluated with Cox-de Boor on normalized time ``linspace(0, 1, T)``, ridge least squares
+Clamped knots (the first/last knot repeated p+1 times, so the curve starts and ends at the first/last control
+point), either uniform or *averaged* (below), basis evaluated with Cox-de Boor on normalized time ``linspace(0, 1, T)``, ridge least squares
 ``(BᵀB + λI) c = Bᵀy`` solved once per (T, N, degree, λ) through a Cholesky factor. The solve is folded into a
 cached projection ``P = (BᵀB + λI)⁻¹ Bᵀ`` so fitting a batch is one matmul.
 
@@ -12,6 +12,15 @@ gripper, N = 30 segments, quantized a 10-step chunk to the zero code: gripper 0.
 gripper stays binary) and a horizon H < N is read back from that grid, so every segment holds a real value and a
 chunk decoded at its own length gets its steps back exactly (step h -> grid point round(h (N-1)/(H-1)) -> step h).
 Both are folded into the cached matrices: fitting and evaluating stay one matmul.
+
+Uniform interior knots make an N = T fit ill-conditioned as T grows: the samples drift against the knots, and where
+they fall midway between two knots an alternating control-point pattern all but vanishes from them. The smallest
+eigenvalue of ``BᵀB`` falls from 1.7e-2 (T = 10) to 3.6e-5 (30), 5.6e-8 (50) and 6e-15 (100); a ridge above it
+leaves a fit floor, and a quantizer that undoes the metric (the ``klt`` quantizer's trajectory space) amplifies
+that mode's rounding error ~170x at T = 30, unseen at the 30 fitted steps and visible at any other horizon.
+``knots="averaged"`` places the interior knots by de Boor's knot averaging of N evenly spaced parameters,
+``t_{j+p} = (u_j + ... + u_{j+p-1}) / p`` (for a cubic: the interior samples but the second and the second to last,
+the not-a-knot end condition): the smallest eigenvalue stays 6.9e-2 at every T = N.
 
 A spline of degree >= 1 fitting fewer steps than it has control points (an N = T spline given a shorter chunk) is
 underdetermined, and the ridge alone then picks the control points between the steps: a small ridge leaves them
@@ -28,15 +37,25 @@ from functools import lru_cache
 import numpy as np
 import torch
 
+KNOT_PLACEMENTS = ("uniform", "averaged")
 
-def clamped_uniform_knots(num_ctrl: int, degree: int) -> np.ndarray:
-    """Knot vector of length ``num_ctrl + degree + 1`` on [0, 1]."""
+
+def clamped_knots(num_ctrl: int, degree: int, placement: str = "uniform") -> np.ndarray:
+    """Knot vector of length ``num_ctrl + degree + 1`` on [0, 1]: interior knots evenly spaced (``"uniform"``) or
+    averaged from ``num_ctrl`` evenly spaced parameters (``"averaged"``, degree >= 2; below it they coincide or,
+    for degree 0, averaging is undefined and the knots stay uniform)."""
+    if placement not in KNOT_PLACEMENTS:
+        raise ValueError(f"knot placement must be one of {KNOT_PLACEMENTS}, got {placement!r}")
     if degree < 0:
         raise ValueError(f"B-spline degree must be >= 0, got {degree}")
     if num_ctrl < degree + 1:
         raise ValueError(
             f"a degree-{degree} B-spline needs at least {degree + 1} control points, got {num_ctrl}"
         )
+    if placement == "averaged" and degree >= 2:
+        u = np.linspace(0.0, 1.0, num_ctrl)
+        inner = np.array([u[j : j + degree].mean() for j in range(1, num_ctrl - degree)])
+        return np.concatenate([np.zeros(degree + 1), inner, np.ones(degree + 1)])
     inner = np.linspace(0.0, 1.0, num_ctrl - degree + 1)
     return np.concatenate([np.zeros(degree), inner, np.ones(degree)])
 
@@ -45,29 +64,29 @@ _NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
 
 
 @lru_cache(maxsize=256)
-def basis_matrix(num_steps: int, num_ctrl: int, degree: int) -> np.ndarray:
+def basis_matrix(num_steps: int, num_ctrl: int, degree: int, knots: str = "uniform") -> np.ndarray:
     """``[T, N]`` float64 basis values at ``t = linspace(0, 1, T)`` (Cox-de Boor, last interval closed)."""
     if num_steps < 1:
         raise ValueError(f"need at least one time step, got {num_steps}")
-    knots = clamped_uniform_knots(num_ctrl, degree)
+    kv = clamped_knots(num_ctrl, degree, knots)
     t = np.linspace(0.0, 1.0, num_steps)
     # Degree 0: indicator of [k_i, k_{i+1}); the last non-empty interval also owns t = 1.
-    n_basis0 = len(knots) - 1
+    n_basis0 = len(kv) - 1
     b = np.zeros((num_steps, n_basis0))
     for i in range(n_basis0):
-        lo, hi = knots[i], knots[i + 1]
+        lo, hi = kv[i], kv[i + 1]
         if hi > lo:
             b[:, i] = (t >= lo) & (t < hi)
-    last = max(i for i in range(n_basis0) if knots[i + 1] > knots[i])
+    last = max(i for i in range(n_basis0) if kv[i + 1] > kv[i])
     b[t >= 1.0, :] = 0.0
     b[t >= 1.0, last] = 1.0
     for p in range(1, degree + 1):
         nb = np.zeros((num_steps, n_basis0 - p))
         for i in range(n_basis0 - p):
-            d1 = knots[i + p] - knots[i]
-            d2 = knots[i + p + 1] - knots[i + 1]
-            left = (t - knots[i]) / d1 * b[:, i] if d1 > 0 else 0.0
-            right = (knots[i + p + 1] - t) / d2 * b[:, i + 1] if d2 > 0 else 0.0
+            d1 = kv[i + p] - kv[i]
+            d2 = kv[i + p + 1] - kv[i + 1]
+            left = (t - kv[i]) / d1 * b[:, i] if d1 > 0 else 0.0
+            right = (kv[i + p + 1] - t) / d2 * b[:, i + 1] if d2 > 0 else 0.0
             nb[:, i] = left + right
         b = nb
     assert b.shape == (num_steps, num_ctrl), b.shape
@@ -82,10 +101,12 @@ def grid_index(num_steps: int, grid: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=256)
-def _projection(num_steps: int, num_ctrl: int, degree: int, ridge: float, bend: float = 0.0) -> np.ndarray:
+def _projection(
+    num_steps: int, num_ctrl: int, degree: int, ridge: float, bend: float = 0.0, knots: str = "uniform"
+) -> np.ndarray:
     """``[N, T]`` ridge projection via the Cholesky factor of ``BᵀB (+ μ DᵀD) + λI`` (cached per key); ``bend`` is
     the μ of the second-difference penalty of an underdetermined ``smooth_short`` fit (0: none)."""
-    b = basis_matrix(num_steps, num_ctrl, degree)
+    b = basis_matrix(num_steps, num_ctrl, degree, knots)
     gram = b.T @ b
     if bend:
         d2 = np.diff(np.eye(num_ctrl), n=2, axis=0)
@@ -103,13 +124,15 @@ SHORT_CURVATURE = 1e-4
 
 
 class BSpline:
-    """One spline family (N control points, degree p, ridge λ); batched over chunks and DoFs, CPU or GPU."""
+    """One spline family (N control points, degree p, ridge λ, knot placement); batched over chunks and DoFs, CPU
+    or GPU."""
 
     def __init__(
         self, num_ctrl: int, degree: int, ridge: float = 1e-3, *, resample_short: bool = False,
-        smooth_short: bool = False,
+        smooth_short: bool = False, knots: str = "uniform",
     ) -> None:  # fmt: skip
-        clamped_uniform_knots(num_ctrl, degree)  # validates
+        clamped_knots(num_ctrl, degree, knots)  # validates
+        self.knots = knots
         if ridge < 0:
             raise ValueError(f"ridge must be >= 0, got {ridge}")
         self.num_ctrl, self.degree, self.ridge = int(num_ctrl), int(degree), float(ridge)
@@ -120,8 +143,10 @@ class BSpline:
         self._cache: dict[tuple, torch.Tensor] = {}
 
     def __repr__(self) -> str:
-        extra = (", resample_short=True" if self.resample_short else "") + (
-            ", smooth_short=True" if self.smooth_short else ""
+        extra = (
+            (", resample_short=True" if self.resample_short else "")
+            + (", smooth_short=True" if self.smooth_short else "")
+            + (f", knots={self.knots!r}" if self.knots != "uniform" else "")
         )
         return f"BSpline(num_ctrl={self.num_ctrl}, degree={self.degree}, ridge={self.ridge}{extra})"
 
@@ -143,21 +168,21 @@ class BSpline:
             n = self.num_ctrl
             select = np.zeros((n, steps))
             select[np.arange(n), grid_index(steps, n)] = 1.0
-            return _projection(n, n, self.degree, self.ridge) @ select
+            return _projection(n, n, self.degree, self.ridge, knots=self.knots) @ select
         if self.smooth_short and steps < self.num_ctrl:
             # The ridge only keeps the penalized Gram positive definite here (1e-9, whatever the config's).
-            return _projection(steps, self.num_ctrl, self.degree, 1e-9, SHORT_CURVATURE)
+            return _projection(steps, self.num_ctrl, self.degree, 1e-9, SHORT_CURVATURE, self.knots)
         if self.ridge == 0 and steps < self.num_ctrl:
             raise ValueError(f"T={steps} < N={self.num_ctrl} control points needs ridge > 0")
-        return _projection(steps, self.num_ctrl, self.degree, self.ridge)
+        return _projection(steps, self.num_ctrl, self.degree, self.ridge, knots=self.knots)
 
     def _basis(self, steps: int) -> np.ndarray:
         """``[T, N]``: trajectory = this @ control points (read back from the N-step grid for a short horizon)."""
         if self._on_grid(steps):
             # Step h reads grid point round(h (N-1)/(H-1)): the inverse of the fit's selection for T = H <= N.
             n = self.num_ctrl
-            return basis_matrix(n, n, self.degree)[grid_index(n, steps)]
-        return basis_matrix(steps, self.num_ctrl, self.degree)
+            return basis_matrix(n, n, self.degree, self.knots)[grid_index(n, steps)]
+        return basis_matrix(steps, self.num_ctrl, self.degree, self.knots)
 
     def gram(self, steps: int) -> np.ndarray:
         """``[N, N]`` ``B^T B`` of the basis at ``steps`` steps, plus the fit's ridge on the diagonal (positive

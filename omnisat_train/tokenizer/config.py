@@ -46,7 +46,7 @@ DEFAULT_EPOCHS = 2.0
 
 #: Fields added after format 1, with the value that reproduces the behaviour before they existed: left out of
 #: :meth:`OmniSATConfig.to_dict` (and the content hash) while they hold it, filled in when a saved file lacks them.
-LEGACY_FIELDS: dict[str, Any] = {"end_of_dof": False, "short_fit": "ridge"}
+LEGACY_FIELDS: dict[str, Any] = {"end_of_dof": False, "short_fit": "ridge", "knots": "uniform"}
 GROUP_LEGACY_FIELDS: dict[str, Any] = {"scalar_step": None, "klt_space": "control", "scalar_rounding": 0.5}
 
 
@@ -101,6 +101,13 @@ class OmniSATConfig:
     P-spline's second-difference penalty, ``bspline.py``); ``"ridge"`` (files saved before round 6) lets
     :attr:`ridge` choose, which at the default's 1e-6 swings between the steps: robosuite, default fitted at
     T = 30, 10-step chunks: 13.3 tokens at MAE 1.3e-2 with ``"curvature"``, 29.5 at 2.7e-2 with ``"ridge"``."""
+    knots: Literal["uniform", "averaged"] = "averaged"
+    """Where the splines of degree >= 2 put their interior knots: ``"averaged"`` (round 7) by de Boor's knot
+    averaging of N evenly spaced parameters, which keeps an N = T fit well conditioned at every T (smallest
+    eigenvalue of ``BᵀB`` 6.9e-2); ``"uniform"`` (the paper and tiny presets, and every file saved before round 7)
+    evenly, whose N = T fit has a near-invisible alternating mode (smallest eigenvalue 3.6e-5 at T = 30, 6e-15 at
+    T = 100): a fit floor wherever the ridge exceeds it, and rounding error that shows up at any horizon other than
+    the fitted one (``bspline.py``)."""
     resample_short: bool = True
     """A degree-0 group fits a chunk of T < N steps on its own N-step grid (each grid point takes the nearest step)
     and reads a horizon H < N back from it, so every T >= 2 decodes its steps back. False is the plain ridge fit of
@@ -245,6 +252,8 @@ class OmniSATConfig:
             raise ValueError(f"residual_tol must be > 0 or None, got {self.residual_tol}")
         if not 0 <= self.layer_dropout < 1:
             raise ValueError(f"layer_dropout must be in [0, 1), got {self.layer_dropout}")
+        if self.knots not in ("uniform", "averaged"):
+            raise ValueError(f"knots must be 'uniform' or 'averaged', got {self.knots!r}")
         if self.short_fit not in ("ridge", "curvature"):
             raise ValueError(f"short_fit must be 'ridge' or 'curvature', got {self.short_fit!r}")
         if self.chunk_len < 2 or any(t < 2 for t in self.extra_chunk_lens):
@@ -288,6 +297,7 @@ PRESETS: dict[str, OmniSATConfig] = {
     "paper": OmniSATConfig(
         num_ctrl=8,
         ridge=1e-3,
+        knots="uniform",
         groups=_paper_groups(),
         default_group=GroupConfig(),
         num_levels=8,
@@ -303,6 +313,7 @@ PRESETS: dict[str, OmniSATConfig] = {
         default_group=GroupConfig(),
         residual_tol=None,
         ridge=1e-3,
+        knots="uniform",
         num_ctrl=6,
         num_levels=4,
         steps=30,

@@ -95,7 +95,7 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
             gc = config.group(g)
             self.splines[g] = BSpline(
                 gc.num_ctrl, gc.degree, config.ridge, resample_short=config.resample_short,
-                smooth_short=config.short_fit == "curvature",
+                smooth_short=config.short_fit == "curvature", knots=config.knots,
             )  # fmt: skip
             quantizers[g] = (
                 ScalarKLT(gc.num_ctrl, gc.codebook_size, gc.scalar_step, rounding=gc.scalar_rounding, metric=(

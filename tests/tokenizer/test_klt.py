@@ -227,3 +227,37 @@ def test_default_spline_is_n_equals_t_and_fits_short_chunks_smoothly(panda_episo
     assert OmniSATConfig.from_dict(legacy).short_fit == "ridge"
     with pytest.raises(ValueError, match="short_fit"):
         dataclasses.replace(cfg, short_fit="spline")
+
+
+def test_default_knots_decode_shorter_chunks_and_other_horizons(panda_episodes, panda_chunks):
+    """The default's averaged knots (round 7) against uniform ones: the same 30-step chunks cost the same, but the
+    uniform N = T spline's near-invisible mode, which the trajectory-space KLT amplifies, shows up wherever the chunk
+    is read at other times than the fitted 30: 20-step chunks and a 30-step chunk decoded at 59 steps (every other
+    step of a real 59-step window) come back with a far larger error. Files saved before the field load uniform."""
+    cfg = dataclasses.replace(preset("default"), steps=50, batch_size=1024, bpe_train_chunks=4000, val_fraction=0.0)
+    lay = ActionLayout.single_arm(7)
+    toks = {k: OmniSATTokenizer.fit(panda_episodes, lay, dataclasses.replace(cfg, knots=k), embodiment="panda",
+                                    progress=False) for k in ("averaged", "uniform")}  # fmt: skip
+    assert cfg.knots == "averaged" and toks["averaged"].splines["position"].knots == "averaged"
+    ep = panda_episodes[3]
+    long = np.stack([ep[i : i + 59] for i in range(0, len(ep) - 59, 7)])
+    scale = np.abs(panda_chunks).mean()
+    out = {}
+    for k, t in toks.items():
+        for label, x, truth, h in (("30", panda_chunks, panda_chunks, 30), ("20", panda_chunks[:, :20],
+                                    panda_chunks[:, :20], 20), ("30 at 59", long[:, ::2], long, 59)):  # fmt: skip
+            ids = t.encode(x, "panda")
+            mae = float(np.abs(t.decode(ids, h, "panda") - truth)[..., :6].mean() / scale)
+            out[k, label] = (float(np.mean([len(i) for i in ids])), mae)
+    (ta, ma), (tu, mu) = out["averaged", "30"], out["uniform", "30"]
+    assert abs(ta - tu) < 0.05 * tu and abs(ma - mu) < 0.1 * mu, out
+    # Robosuite held out (benchmark, 200 fit steps): 20 steps 2.3e-2 -> 1.35e-2, 59 steps 8.6e-2 -> 2.4e-2; on this
+    # one training episode: 2.2e-2 -> 2.2e-2 and 5.7e-2 -> 3.1e-2.
+    assert out["averaged", "20"][1] < out["uniform", "20"][1] and out["averaged", "20"][0] < 1.02 * out["uniform", "20"][0]
+    assert out["averaged", "30 at 59"][1] < 0.7 * out["uniform", "30 at 59"][1], out
+    assert "knots" not in toks["uniform"].config.to_dict() and cfg.to_dict()["knots"] == "averaged"
+    legacy = {k: v for k, v in cfg.to_dict().items() if k != "knots"}
+    assert OmniSATConfig.from_dict(legacy).knots == "uniform"
+    assert preset("paper").knots == preset("tiny").knots == "uniform"
+    with pytest.raises(ValueError, match="knots"):
+        dataclasses.replace(cfg, knots="chebyshev")

@@ -34,20 +34,22 @@ def test_layout_validation(kwargs, msg):
 
 
 # --- B-spline consistency encoding --------------------------------------------------------------------------
+@pytest.mark.parametrize("knots", ["uniform", "averaged"])
 @pytest.mark.parametrize("degree", [0, 1, 2, 3, 4])
-def test_bspline_partition_of_unity(degree):
-    b = basis_matrix(37, 9, degree)
+def test_bspline_partition_of_unity(degree, knots):
+    b = basis_matrix(37, 9, degree, knots)
     np.testing.assert_allclose(b.sum(1), 1.0, atol=1e-12)
     assert (b >= -1e-15).all()
 
 
+@pytest.mark.parametrize("knots", ["uniform", "averaged"])
 @pytest.mark.parametrize("degree", [1, 2, 3, 4])
 @pytest.mark.parametrize("num_steps", [7, 30, 64])
-def test_bspline_fits_polynomials_up_to_degree_exactly(degree, num_steps):
+def test_bspline_fits_polynomials_up_to_degree_exactly(degree, num_steps, knots):
     t = torch.linspace(0, 1, num_steps, dtype=torch.float64)
     coeffs = torch.tensor([0.3, -1.2, 2.0, -0.7, 0.4], dtype=torch.float64)[: degree + 1]
     y = sum(c * t**k for k, c in enumerate(coeffs))[None, :, None].repeat(2, 1, 3)
-    exact = BSpline(num_ctrl=7, degree=degree, ridge=0.0)
+    exact = BSpline(num_ctrl=7, degree=degree, ridge=0.0, knots=knots)
     ctrl = exact.fit(y)
     assert ctrl.shape == (2, 3, 7)
     assert (exact.evaluate(ctrl, num_steps) - y).abs().max() < 1e-9
@@ -127,6 +129,30 @@ def test_bspline_degree0_short_chunks_go_through_the_grid():
     y = torch.from_numpy(np.sign(rng.standard_normal((2, 45, 1))))
     np.testing.assert_array_equal(s.fit(y), BSpline(30, 0, ridge=0.0).fit(y))  # T >= N: the plain fit
     assert not BSpline(8, 3, resample_short=True).resample_short  # only a piecewise-constant spline resamples
+
+
+def test_averaged_knots_keep_an_interpolating_spline_well_conditioned():
+    """N = T (the default's spline): with uniform knots the samples drift against the knots and an alternating
+    control-point pattern all but vanishes from them (smallest eigenvalue of BᵀB 3.6e-5 at T = 30, ~1e-14 at 100);
+    knot averaging keeps it at ~7e-2 at every T, so a 100-step chunk of noise is interpolated through the default's
+    1e-6 ridge, where the uniform spline's fit leaves a floor."""
+    from omnisat_train.tokenizer.bspline import clamped_knots
+
+    n = 12  # cubic, averaged: the interior knots are the parameters but the second and second to last (not-a-knot)
+    np.testing.assert_allclose(clamped_knots(n, 3, "averaged")[4:-4], np.linspace(0, 1, n)[2:-2], atol=1e-15)
+    np.testing.assert_array_equal(clamped_knots(n, 0, "averaged"), clamped_knots(n, 0))  # a step function: uniform
+    np.testing.assert_allclose(clamped_knots(n, 1, "averaged"), clamped_knots(n, 1), atol=1e-15)
+    for t in (10, 30, 50, 100):
+        lam = {k: np.linalg.eigvalsh(basis_matrix(t, t, 3, k).T @ basis_matrix(t, t, 3, k))[0] for k in ("uniform", "averaged")}
+        assert lam["averaged"] > 0.05, (t, lam)
+    assert lam["uniform"] < 1e-12, lam  # T = 100
+    y = torch.from_numpy(np.random.default_rng(0).standard_normal((4, 100, 2)))
+    for knots, tol in (("averaged", 1e-4), ("uniform", None)):
+        s = BSpline(100, 3, ridge=1e-6, knots=knots)
+        err = float((s.evaluate(s.fit(y), 100) - y).abs().mean())
+        assert err < tol if tol else err > 1e-2, (knots, err)
+    with pytest.raises(ValueError, match="knot placement"):
+        BSpline(8, 3, knots="chebyshev")
 
 
 def test_bspline_smooth_short_passes_through_the_steps_and_bends_least(panda_chunks):
