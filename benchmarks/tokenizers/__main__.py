@@ -17,6 +17,7 @@ from benchmarks.common import RESULTS, RunInfo
 from benchmarks.tokenizers import measure as measuring
 from benchmarks.tokenizers.data import DATASETS, load_or_skip
 from benchmarks.tokenizers.methods import (
+    consistency_run,
     fit_omnisat,
     fit_pooled,
     fit_speed,
@@ -51,9 +52,9 @@ def main() -> None:
                    "tests/data slices)")  # fmt: skip
     p.add_argument("--datasets", default=None, help="comma-separated subset of " + ",".join(DATASETS))
     p.add_argument("--methods", default="fast,beast,binning,omnisat", help="comma-separated method families")
-    p.add_argument("--sweeps", default="grid,pooled,horizon,speed",
+    p.add_argument("--sweeps", default="grid,pooled,horizon,consistency,speed",
                    help="full-run parts: grid (every method per dataset), pooled (one OmniSAT over all datasets), "
-                   "horizon (T = 10/20/50 for OmniSAT and FAST), klt (the KLT + scalar quantizer's step x control points fronts), klt-traj (the same, orthonormal in the trajectory's space: the default's family), speed (fit on 1M chunks), throughput (encode/decode "
+                   "horizon (T = 10/20/50 and the natural T for OmniSAT and FAST), klt (the KLT + scalar quantizer's step x control points fronts), klt-traj (the same, orthonormal in the trajectory's space: the default's family), consistency (the default fitted at T on shorter chunks and decoded at 2T-1), speed (fit on 1M chunks), throughput (encode/decode "
                    "rates of FAST and OmniSAT back to back in the default environment (torch threads left as they are); not in the default list: run it alone)")  # fmt: skip
     p.add_argument(
         "--only", default=None, help="comma-separated method labels to run (default: all of the grid)"
@@ -128,7 +129,7 @@ def main() -> None:
                 )
     if not args.quick and "horizon" in sweeps:
         for name in [n for n in names if n != "bridge"]:
-            for T in (10, 20, 50):
+            for T in sorted({10, 20, 50, DATASETS[name]["natural_T"]}):  # Adroit's natural T is 100
                 data = load_or_skip(name, args.root, horizon=T)
                 if data is None:
                     continue
@@ -148,6 +149,10 @@ def main() -> None:
             datas["robosuite"], False, {"fast"}, {"FAST s10 v2048", "FAST-dofmajor s10 v2048"}
         )
         records.append(fit_speed(datas["robosuite"]))
+
+    if not args.quick and "omnisat" in methods and "consistency" in sweeps:
+        for name in [n for n in datas if n != "bridge"]:
+            records += consistency_run(datas[name], args.root, steps)
 
     if not args.quick and "throughput" in sweeps and "robosuite" in datas:
         records += throughput_run(datas["robosuite"])

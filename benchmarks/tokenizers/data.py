@@ -16,7 +16,7 @@ THROUGHPUT_BATCH = 4096
 
 DATASETS: dict[str, dict[str, Any]] = {
     # name: registry sources pooled as one embodiment, chunk length T (steps), stride (steps), natural chunk length
-    # (1 s of steps at the dataset's rate; the horizon sweep's T = 10 / 20 / 50 covers each)
+    # (1 s of steps at the dataset's rate; the horizon sweep runs T = 10 / 20 / 50 and each natural T)
     "robosuite": {"sources": ["robosuite_panda", "robosuite_handover"], "T": 30, "stride": 10, "natural_T": 20},
     "puma": {"sources": ["puma_abb", "puma_kinova"], "T": 30, "stride": 10, "natural_T": 10},
     "myodm_wrist": {"sources": ["myodm_wrist"], "T": 30, "stride": 10, "natural_T": 50},

@@ -334,6 +334,42 @@ def throughput_run(data: dict) -> list[dict]:
     return out
 
 
+#: Chunk lengths a tokenizer fitted at the dataset's T encodes in the consistency sweep (each decoded at its length).
+CONSISTENCY_STEPS = (5, 10, 20, 25)
+
+
+def consistency_run(data: dict, root: Any, steps: int) -> list[dict]:
+    """The consistency encoding, measured: the default fitted at the dataset's T encodes held-out chunks of
+    :data:`CONSISTENCY_STEPS` steps (each decoded at its own length), and every other step of a held-out
+    ``2T - 1``-step window (decoded at ``2T - 1``: the steps between the fitted ones are new to it). Next to it the
+    same configuration with the uniform knots of round 6 and earlier (``knots="uniform"``)."""
+    import dataclasses
+
+    from benchmarks.tokenizers.data import load_split
+    from benchmarks.tokenizers.measure import _errors
+    from omnisat_train.tokenizer.config import OmniSATConfig
+
+    T, name = data["T"], data["name"]
+    test, long = data["test_chunks"], load_split(name, root, horizon=2 * T - 1)["test_chunks"]
+    cases = [(f"{k} of {T} steps", test[:, :k], test[:, :k], k) for k in CONSISTENCY_STEPS if k < T]
+    cases.append((f"{T} steps decoded at {2 * T - 1}", long[:, ::2], long, 2 * T - 1))
+    cfg = OmniSATConfig(**_omnisat_fit_settings(steps))
+    out = []
+    for label, c in (("OmniSAT default", cfg), ("OmniSAT default knots-uniform", dataclasses.replace(cfg, knots="uniform"))):
+        tok, fit_s = fit_omnisat(data, c)
+        rows = []
+        for case, x, truth, h in cases:
+            ids = tok.encode_report(x, embodiment=name).ids
+            err = _errors(data, truth, tok.decode(ids, h, embodiment=name))
+            rows.append({"case": case, "encoded_steps": int(x.shape[1]), "decoded_steps": h, "chunks": len(ids),
+                         "tokens_mean": float(np.mean([len(i) for i in ids])), "mae_norm": err["mae_norm"],
+                         "max_err": err["max_err"]})  # fmt: skip
+            print(f"  {label} [{case}]: {rows[-1]['tokens_mean']:.1f} tok, MAE {err['mae_norm']:.3g}", flush=True)
+        out.append({"dataset": name, "method": f"{label} (consistency)", "kind": "consistency", "horizon": T,
+                    "split": data["split"], "config": dataclasses.asdict(c), "fit_s": fit_s, "rows": rows})  # fmt: skip
+    return out
+
+
 def fit_speed(data: dict) -> dict:
     """Fit the default configuration on 1M sampled chunks (batch 8192) and measure it like every other record."""
     from omnisat_train.tokenizer.config import OmniSATConfig

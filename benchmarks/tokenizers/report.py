@@ -44,7 +44,9 @@ def markdown(
         "",
     ]
     for ds in dict.fromkeys(r["dataset"] for r in records):
-        rows = [r for r in records if r["dataset"] == ds]
+        rows = [r for r in records if r["dataset"] == ds and "kind" not in r]
+        if not rows:
+            continue
         lines += [f"## {ds}", "", splits.get(ds, rows[0].get("split", "")), ""]
         if ds == "synthetic":
             lines += ["| method | tokens mean (p99/max) | vs reference 19.5 | values/tok | MAE norm (reference 1.03e-2) | max err |",
@@ -83,7 +85,26 @@ def markdown(
                 f"{r['encode_chunks_per_s']:.0f} | {r['decode_chunks_per_s']:.0f} |"
             )
         lines.append("")
-    return "\n".join(lines)
+    return "\n".join(lines + consistency_table(records))
+
+
+def consistency_table(records: list[dict]) -> list[str]:
+    """The consistency sweep: each dataset's default, fitted at its T, on shorter chunks and at a finer horizon."""
+    recs = [r for r in records if r.get("kind") == "consistency"]
+    if not recs:
+        return []
+    lines = ["## Consistency encoding: one tokenizer, other chunk lengths", "",
+             "The default fitted at the dataset's T (`--sweeps consistency`), tokens / MAE norm on held-out chunks of "
+             "fewer steps (decoded at their length) and on every other step of a 2T-1-step window decoded at 2T-1; "
+             "`knots-uniform` is the same configuration with round 6's uniform knots.", ""]  # fmt: skip
+    cases = list(dict.fromkeys(row["case"] for r in recs for row in r["rows"]))
+    lines += ["| dataset | method | " + " | ".join(cases) + " |", "|---|---|" + "---|" * len(cases)]
+    for r in recs:
+        by_case = {row["case"]: row for row in r["rows"]}
+        cells = [f"{by_case[c]['tokens_mean']:.1f} / {by_case[c]['mae_norm']:.3g}" if c in by_case else "-"
+                 for c in cases]  # fmt: skip
+        lines.append(f"| {r['dataset']} | {r['method'].removesuffix(' (consistency)')} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 #: MAE targets (normalized units) of the matched-error table.
@@ -115,8 +136,9 @@ def families(method: str) -> list[str]:
 
 
 def _on_front(r: dict) -> bool:
-    """Records that belong in the fronts and plots (not the short fits of the throughput run)."""
-    return "(throughput run)" not in r["method"]
+    """Records that belong in the fronts and plots (not the short fits of the throughput run, nor the consistency
+    sweep's records, which hold a row per encoded chunk length)."""
+    return "kind" not in r and "(throughput run)" not in r["method"]
 
 
 def front(points: list[tuple[float, float]]) -> list[tuple[float, float]]:

@@ -49,3 +49,25 @@ def test_quick_mode_writes_json_table_and_plot(quick_run):
     assert by["FAST s10 v2048"]["values_per_token"] > 2
     table = (quick_run / "tokenizers_quick.md").read_text()
     assert "OmniSAT default" in table and "FAST s10 v2048" in table
+
+
+def test_consistency_sweep_measures_shorter_chunks_and_a_finer_horizon(tmp_path):
+    """``--sweeps consistency``: the default fitted at T = 30 on held-out chunks of fewer steps and decoded at 59
+    steps, next to round 6's uniform knots, whose amplified near-null mode shows at the 59 steps."""
+    cmd = [sys.executable, "-m", "benchmarks.tokenizers", "--root", str(REPO / "tests" / "data"), "--datasets",
+           "robosuite", "--methods", "omnisat", "--sweeps", "consistency", "--omnisat-steps", "10", "--out",
+           str(tmp_path)]  # fmt: skip
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    records = {r["method"]: r for r in json.loads((tmp_path / "tokenizers.json").read_text())}
+    assert set(records) == {"OmniSAT default (consistency)", "OmniSAT default knots-uniform (consistency)"}
+    rows = {m: {row["case"]: row for row in r["rows"]} for m, r in records.items()}
+    ours, uniform = rows["OmniSAT default (consistency)"], rows["OmniSAT default knots-uniform (consistency)"]
+    assert list(ours) == ["5 of 30 steps", "10 of 30 steps", "20 of 30 steps", "25 of 30 steps",
+                          "30 steps decoded at 59"]  # fmt: skip
+    for case, row in ours.items():
+        assert row["tokens_mean"] > 0 and 0 < row["mae_norm"] <= row["max_err"], case
+    assert ours["30 steps decoded at 59"]["decoded_steps"] == 59
+    assert ours["30 steps decoded at 59"]["mae_norm"] < 0.7 * uniform["30 steps decoded at 59"]["mae_norm"]
+    table = (tmp_path / "tokenizers.md").read_text()
+    assert "## Consistency encoding" in table and "| robosuite | OmniSAT default knots-uniform |" in table
