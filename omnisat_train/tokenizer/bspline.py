@@ -1,9 +1,9 @@
 """Consistency encoding: any chunk length T -> a fixed number N of B-spline control points per DoF.
 
 Clamped knots (the first/last knot repeated p+1 times, so the curve starts and ends at the first/last control
-point), either uniform or *averaged* (below), basis evaluated with Cox-de Boor on normalized time ``linspace(0, 1, T)``, ridge least squares
-``(BᵀB + λI) c = Bᵀy`` solved once per (T, N, degree, λ) through a Cholesky factor. The solve is folded into a
-cached projection ``P = (BᵀB + λI)⁻¹ Bᵀ`` so fitting a batch is one matmul.
+point), uniform or *averaged* (below), basis evaluated with Cox-de Boor on normalized time ``linspace(0, 1, T)``,
+ridge least squares ``(BᵀB + λI) c = Bᵀy`` solved once per (T, N, degree, λ, knots) through a Cholesky factor. The
+solve is folded into a cached projection ``P = (BᵀB + λI)⁻¹ Bᵀ`` so fitting a batch is one matmul.
 
 A piecewise-constant (degree-0) spline with more segments than the chunk has steps (T < N) leaves segments that no
 step falls in; the ridge fit sets them to 0, a control-point vector no codebook was trained on (OmniSAT's default
