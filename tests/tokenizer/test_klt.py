@@ -244,16 +244,19 @@ def test_default_knots_decode_shorter_chunks_and_other_horizons(panda_episodes, 
     scale = np.abs(panda_chunks).mean()
     out = {}
     for k, t in toks.items():
-        for label, x, truth, h in (("30", panda_chunks, panda_chunks, 30), ("20", panda_chunks[:, :20],
-                                    panda_chunks[:, :20], 20), ("30 at 59", long[:, ::2], long, 59)):  # fmt: skip
+        cases = [("30", panda_chunks, panda_chunks, 30), ("30 at 59", long[:, ::2], long, 59)]
+        cases += [(str(k), panda_chunks[:, :k], panda_chunks[:, :k], k) for k in (20, 25)]
+        for label, x, truth, h in cases:
             ids = t.encode(x, "panda")
             mae = float(np.abs(t.decode(ids, h, "panda") - truth)[..., :6].mean() / scale)
             out[k, label] = (float(np.mean([len(i) for i in ids])), mae)
     (ta, ma), (tu, mu) = out["averaged", "30"], out["uniform", "30"]
     assert abs(ta - tu) < 0.05 * tu and abs(ma - mu) < 0.1 * mu, out
     # Robosuite held out (benchmark, 200 fit steps): 20 steps 2.3e-2 -> 1.35e-2, 59 steps 8.6e-2 -> 2.4e-2; on this
-    # one training episode: 2.2e-2 -> 2.2e-2 and 5.7e-2 -> 3.1e-2.
-    assert out["averaged", "20"][1] < out["uniform", "20"][1] and out["averaged", "20"][0] < 1.02 * out["uniform", "20"][0]
+    # one training episode: 20 / 25 steps 2.22e-2 / 2.41e-2 -> 2.16e-2 / 2.30e-2, 59 steps 5.7e-2 -> 3.1e-2.
+    for k in ("20", "25"):
+        assert out["averaged", k][1] < min(out["uniform", k][1], ma), (k, out)
+        assert out["averaged", k][0] < 1.02 * out["uniform", k][0], (k, out)
     assert out["averaged", "30 at 59"][1] < 0.7 * out["uniform", "30 at 59"][1], out
     assert "knots" not in toks["uniform"].config.to_dict() and cfg.to_dict()["knots"] == "averaged"
     legacy = {k: v for k, v in cfg.to_dict().items() if k != "knots"}
