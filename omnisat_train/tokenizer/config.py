@@ -6,6 +6,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from .bspline import KNOT_PLACEMENTS
+
 
 @dataclass(frozen=True)
 class GroupConfig:
@@ -252,8 +254,8 @@ class OmniSATConfig:
             raise ValueError(f"residual_tol must be > 0 or None, got {self.residual_tol}")
         if not 0 <= self.layer_dropout < 1:
             raise ValueError(f"layer_dropout must be in [0, 1), got {self.layer_dropout}")
-        if self.knots not in ("uniform", "averaged"):
-            raise ValueError(f"knots must be 'uniform' or 'averaged', got {self.knots!r}")
+        if self.knots not in KNOT_PLACEMENTS:
+            raise ValueError(f"knots must be one of {KNOT_PLACEMENTS}, got {self.knots!r}")
         if self.short_fit not in ("ridge", "curvature"):
             raise ValueError(f"short_fit must be 'ridge' or 'curvature', got {self.short_fit!r}")
         if self.chunk_len < 2 or any(t < 2 for t in self.extra_chunk_lens):
