@@ -111,7 +111,12 @@ class CodeStream:
         zero = np.concatenate([np.full(n, -1 if z is None else z) for _, n, z in self.runs])
         self._zero_at = zero[None]  # -1 where the DoF cannot end early: no symbol equals it, so it is never a tail
         self._run_stop = np.repeat([s + n for s, n, _ in self.runs], self._run_len)  # the DoF's end, per position
-        self._run_first = self._run_j[0] == 0
+        self._run_starts = np.array([s for s, _, _ in self.runs], dtype=np.intp)
+        self._run_j1 = (self._run_j + 1).astype(np.int16)  # place in the DoF + 1 (0: a zero code)
+        self._lo32 = self.lo.astype(np.int32)[None]
+        self._zero_at32 = self._zero_at.astype(np.int32)
+        self._run_j16 = self._run_j.astype(np.int16)
+        self._run_of = np.repeat(np.arange(len(self.runs)), self._run_len)  # each position's DoF
         self._positions = np.arange(self.length, dtype=np.int32)[None]
         self._zero_symbols, self._zero_slot = np.unique(zero, return_inverse=True)
         # For the grammar: where an end-of-DoF jumps to (the DoF's end; -1 where the DoF cannot end early).
@@ -120,27 +125,23 @@ class CodeStream:
     def symbols(self, codes: np.ndarray) -> np.ndarray:
         """Stream-ordered codes ``[B, S]`` -> the base symbols the BPE reads, ``[B, S]``: the stream's symbols, or
         with ``end_of_dof`` each row's symbols first and -1 after its end."""
-        sym = codes + self.lo[None]
+        # int32 throughout: on the 2-core machine the page faults of fresh int64 temporaries cost more than the
+        # arithmetic (a [4096, 181] copy took 3 ms).
+        sym = codes.astype(np.int32)
+        sym += self._lo32
         if self.eod is None:
             return sym
-        # Per position: the DoF's non-zero codes at or after it (a reversed cumulative sum, less the one past the
-        # DoF's end), every row and DoF at once. Where none are left the DoF's zero tail starts: its first position
-        # becomes the end-of-DoF symbol and the rest is dropped. A DoF that cannot end early never has a tail.
-        nonzero = sym != self._zero_at
-        after = np.zeros((len(sym), self.length + 1), dtype=np.int32)
-        after[:, :-1] = np.cumsum(nonzero[:, ::-1], axis=1, dtype=np.int32)[:, ::-1]
-        tail = after[:, :-1] == after[:, self._run_stop]
-        tail_starts = tail.copy()
-        tail_starts[:, 1:] &= ~tail[:, :-1] | self._run_first[1:]
-        keep = ~tail | tail_starts
-        # Each row's kept symbols moved to its front (a kept symbol's place less the dropped ones before it), the
-        # dropped ones to a spare last column: one scatter into the flat [B, S + 1] output.
-        width = self.length + 1
-        dest = np.where(keep, self._positions - np.cumsum(~keep, axis=1, dtype=np.int32), self.length)
-        dest = dest + np.arange(len(sym), dtype=np.intp)[:, None] * width  # intp: B * (S + 1) may pass 2**31
-        out = np.full((len(sym), width), -1, dtype=np.int64)
-        out.ravel()[dest.ravel()] = np.where(tail_starts, self.eod, sym).ravel()
-        return out[:, :-1]
+        # Per DoF, the places it spells out: up to its last non-zero code (a max over the DoF's places, every row at
+        # once), and where that leaves a zero tail, its first place, which becomes the end-of-DoF symbol; the rest
+        # of the tail is dropped. A DoF that cannot end early has no zero symbol (-1): its last code is "non-zero".
+        last = np.maximum.reduceat((sym != self._zero_at32) * self._run_j1, self._run_starts, axis=1)
+        last = np.repeat(last, self._run_len, axis=1)  # per position (C order: a fancy-index gather is F order)
+        sym[self._run_j16 == last] = self.eod  # never true without a tail (last = the DoF's length)
+        keep = self._run_j16 <= last
+        # Each row's kept symbols, in order, moved to its front (boolean indexing reads row-major): -1 after them.
+        out = np.full_like(sym, -1)
+        out[self._positions < keep.sum(1, keepdims=True)] = sym[keep]
+        return out
 
     def _spelled_out(self, flat: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Read the BPE's symbols back to the stream: ``[B, S]`` symbols (-1 where a row ran out) and the symbols
