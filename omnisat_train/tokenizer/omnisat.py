@@ -21,6 +21,7 @@ directory, the content hash and ``inspect`` in ``omnisat_files.py``.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -50,6 +51,10 @@ from .omnisat_metrics import OmniSATMetricsMixin
 from .rvq import ResidualVQ
 from .stream import CodeStream, symbol_offsets
 from .threads import one_blas_thread
+
+#: Rows per BPE call of a large encode (:meth:`OmniSATTokenizer._encode_ids`): 4 parts of the 4096-chunk throughput
+#: batch measured best; much smaller parts pay the per-call cost of ``tokenizers``.
+ENCODE_PART_ROWS = 1024
 
 
 class ResidualMLP(nn.Module):
@@ -312,9 +317,7 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
     def encode_report(self, chunks: ChunkInput, embodiment: str | None = None) -> EncodeReport:
         """Encode, clipping out-of-range values, and say which chunks were clipped (benchmarks, audits)."""
         self._require_bpe()
-        emb = self._embodiment(embodiment)
-        codes, clipped, reasons = self._encode_codes(chunks, emb, clip=True)
-        return EncodeReport(self.bpe.encode(self.codes_to_symbols(codes, emb)), clipped, reasons)
+        return EncodeReport(*self._encode_ids(chunks, self._embodiment(embodiment), clip=True))
 
     def encode(
         self, chunks: ChunkInput, embodiment: str | None = None, *, clip: bool = False
@@ -325,8 +328,28 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
         step, DoF and value; ``clip=True`` clips it to the range instead (:meth:`encode_report` says which).
         """
         self._require_bpe()
-        emb = self._embodiment(embodiment)
-        return self.bpe.encode(self.codes_to_symbols(self._encode_codes(chunks, emb, clip)[0], emb))
+        return self._encode_ids(chunks, self._embodiment(embodiment), clip)[0]
+
+    @one_blas_thread()
+    def _encode_ids(self, chunks: ChunkInput, emb: str, clip: bool) -> tuple[list[list[int]], np.ndarray, list[str]]:
+        """Ids per chunk, which were out of range, why. A large batch goes in parts of ``ENCODE_PART_ROWS``: while
+        the HF ``tokenizers`` BPE spells one part (in Rust, without the GIL) this thread computes the next part's
+        codes, so the two halves of an encode overlap instead of taking turns (+10-20% chunks/s on 2 cores). The ids
+        are the same: a chunk's codes do not depend on the rest of its batch (``_fit_np``), nor its BPE."""
+        parts, clipped, reasons = self._normalized_batches(chunks, emb, clip)
+        stream, step = self._streams[emb], ENCODE_PART_ROWS
+        pieces = [(rows[i : i + step], x[i : i + step]) for rows, x in parts for i in range(0, len(rows), step)]
+        if len(pieces) == 1:
+            spelled = [self.bpe.encode(stream.symbols(self._codes(pieces[0][1], emb)))]
+        else:
+            with ThreadPoolExecutor(1, thread_name_prefix="omnisat-bpe") as pool:
+                futures = [pool.submit(self.bpe.encode, stream.symbols(self._codes(x, emb))) for _, x in pieces]
+                spelled = [f.result() for f in futures]
+        ids: list[list[int]] = [[] for _ in range(len(clipped))]
+        for (rows, _), part in zip(pieces, spelled, strict=True):
+            for r, row_ids in zip(rows.tolist(), part, strict=True):
+                ids[r] = row_ids
+        return ids, clipped, reasons
 
     @one_blas_thread()
     def decode(
