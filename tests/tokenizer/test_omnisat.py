@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from omnisat_train.tokenizer.base import TokenizerInputError
 from omnisat_train.tokenizer.config import GroupConfig, OmniSATConfig, preset
 from omnisat_train.tokenizer.layout import ActionLayout
 from omnisat_train.tokenizer.omnisat import EmbodimentData, OmniSATTokenizer
@@ -116,6 +117,27 @@ def test_ids_do_not_depend_on_the_batch():
     perm = np.random.default_rng(0).permutation(len(chunks))
     assert tok.encode(chunks[perm], "robot") == [batch[i] for i in perm]
     assert tok.encode([episodes[0][:17], *chunks, episodes[1][:9]], "robot")[1:-1] == batch
+
+
+def test_a_batch_encoded_in_parts_gets_the_ids_of_one_call(monkeypatch, panda_tok, panda_chunks, panda_episodes):
+    """A large encode goes in parts (the BPE of one in a worker thread while the next part's codes are computed):
+    the same ids in the same order, for one length and for mixed lengths, and the same range errors."""
+    import omnisat_train.tokenizer.omnisat as omnisat_module
+
+    mixed = [panda_episodes[0][:17], *panda_chunks[:11], panda_episodes[1][:9], *panda_chunks[11:20]]
+    whole, whole_mixed = panda_tok.encode(panda_chunks, "panda"), panda_tok.encode(mixed, "panda")
+    report = panda_tok.encode_report(panda_chunks * 3, "panda")
+    monkeypatch.setattr(omnisat_module, "ENCODE_PART_ROWS", 4)
+    assert len(panda_chunks) > 8
+    assert panda_tok.encode(panda_chunks, "panda") == whole
+    assert panda_tok.encode(mixed, "panda") == whole_mixed
+    parted = panda_tok.encode_report(panda_chunks * 3, "panda")
+    assert parted.ids == report.ids and parted.reasons == report.reasons and report.clipped.any()
+    np.testing.assert_array_equal(parted.clipped, report.clipped)
+    bad = panda_chunks.copy()
+    bad[6, 3, 2] = 1e3
+    with pytest.raises(TokenizerInputError, match="chunk 6"):
+        panda_tok.encode(bad, "panda")
 
 
 def test_strict_and_relaxed_decode_of_corrupted_sequences(panda_tok, panda_chunks):
