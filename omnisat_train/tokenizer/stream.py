@@ -116,7 +116,6 @@ class CodeStream:
         self._lo32 = self.lo.astype(np.int32)[None]
         self._zero_at32 = self._zero_at.astype(np.int32)
         self._run_j16 = self._run_j.astype(np.int16)
-        self._run_of = np.repeat(np.arange(len(self.runs)), self._run_len)  # each position's DoF
         self._positions = np.arange(self.length, dtype=np.int32)[None]
         self._zero_symbols, self._zero_slot = np.unique(zero, return_inverse=True)
         # For the grammar: where an end-of-DoF jumps to (the DoF's end; -1 where the DoF cannot end early).
@@ -125,8 +124,8 @@ class CodeStream:
     def symbols(self, codes: np.ndarray) -> np.ndarray:
         """Stream-ordered codes ``[B, S]`` -> the base symbols the BPE reads, ``[B, S]``: the stream's symbols, or
         with ``end_of_dof`` each row's symbols first and -1 after its end."""
-        # int32 throughout: on the 2-core machine the page faults of fresh int64 temporaries cost more than the
-        # arithmetic (a [4096, 181] copy took 3 ms).
+        # int32 / int16 temporaries in C order: half the memory traffic of int64, and no op walks a transposed view
+        # (11 -> 4 ms for the 4096 x 181 throughput batch; docs/tokenizer.md, session 16).
         sym = codes.astype(np.int32)
         sym += self._lo32
         if self.eod is None:
