@@ -107,15 +107,13 @@ class CodeStream:
         assert self.eod is None or [s for s, _, _ in self.runs] == list(np.cumsum([0] + [n for _, n, _ in self.runs])[:-1])
         # Per stream position: its DoF (run), its place in the DoF, the DoF's zero symbol (-1: none).
         self._run_len = np.array([n for _, n, _ in self.runs])
-        self._run_j = np.concatenate([np.arange(n) for _, n, _ in self.runs])[None]
+        self._run_j = np.concatenate([np.arange(n) for _, n, _ in self.runs])[None].astype(np.int16)
         zero = np.concatenate([np.full(n, -1 if z is None else z) for _, n, z in self.runs])
-        self._zero_at = zero[None]  # -1 where the DoF cannot end early: no symbol equals it, so it is never a tail
+        # -1 where the DoF cannot end early: no symbol equals it, so it is never a tail.
+        self._zero_at = zero[None].astype(np.int32)
         self._run_stop = np.repeat([s + n for s, n, _ in self.runs], self._run_len)  # the DoF's end, per position
         self._run_starts = np.array([s for s, _, _ in self.runs], dtype=np.intp)
-        self._run_j1 = (self._run_j + 1).astype(np.int16)  # place in the DoF + 1 (0: a zero code)
         self._lo32 = self.lo.astype(np.int32)[None]
-        self._zero_at32 = self._zero_at.astype(np.int32)
-        self._run_j16 = self._run_j.astype(np.int16)
         self._positions = np.arange(self.length, dtype=np.int32)[None]
         self._zero_symbols, self._zero_slot = np.unique(zero, return_inverse=True)
         # For the grammar: where an end-of-DoF jumps to (the DoF's end; -1 where the DoF cannot end early).
@@ -133,10 +131,10 @@ class CodeStream:
         # Per DoF, the places it spells out: up to its last non-zero code (a max over the DoF's places, every row at
         # once), and where that leaves a zero tail, its first place, which becomes the end-of-DoF symbol; the rest
         # of the tail is dropped. A DoF that cannot end early has no zero symbol (-1): its last code is "non-zero".
-        last = np.maximum.reduceat((sym != self._zero_at32) * self._run_j1, self._run_starts, axis=1)
+        last = np.maximum.reduceat((sym != self._zero_at) * (self._run_j + 1), self._run_starts, axis=1)
         last = np.repeat(last, self._run_len, axis=1)  # per position (C order: a fancy-index gather is F order)
-        sym[self._run_j16 == last] = self.eod  # never true without a tail (last = the DoF's length)
-        keep = self._run_j16 <= last
+        sym[self._run_j == last] = self.eod  # never true without a tail (last = the DoF's length)
+        keep = self._run_j <= last
         # Each row's kept symbols, in order, moved to its front (boolean indexing reads row-major): -1 after them.
         out = np.full_like(sym, -1)
         out[self._positions < keep.sum(1, keepdims=True)] = sym[keep]
