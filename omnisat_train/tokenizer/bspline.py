@@ -213,6 +213,10 @@ class BSpline:
         rows = np.ascontiguousarray(y.transpose(0, 2, 1), dtype=np.float64).reshape(b * d, t)
         return (rows @ proj_t).reshape(b, d, self.num_ctrl)
 
+    def basis_np(self, horizon: int) -> np.ndarray:
+        """``[horizon, N]`` float64 (cached): a DoF's trajectory is this times its control points."""
+        return self._get("B", int(horizon), torch.device("cpu"), torch.float64).numpy()
+
     def evaluate_np(self, ctrl: np.ndarray, horizon: int) -> np.ndarray:
         """:meth:`evaluate` in numpy for the CPU decode: ``[B, D, N]`` float32 -> ``[B, horizon, D]`` float32 (one
         2-D GEMM; no torch kernel between the decode's numpy steps)."""

@@ -120,6 +120,13 @@ class ScalarKLT(nn.Module):
         out = coef @ synthesis.cpu().numpy() + self.mean.cpu().numpy()
         return out.astype(np.float32)
 
+    def decode_map(self, then: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The decode followed by a linear map ``items @ then`` (``then``: ``[dim, H]``, e.g. a spline basis
+        transposed) as one affine map of the integers: ``(k @ W + m)`` with ``k = code - num_symbols // 2`` (0 for a
+        missing code) equals ``decode(codes) @ then``. ``([dim, H], [H])`` float64: one GEMM instead of two."""
+        synthesis = (self.synthesis if self.metric is not None else self.basis.T).cpu().numpy()
+        return (self.step * synthesis) @ then, self.mean.cpu().numpy() @ then
+
     @torch.no_grad()
     def usage(self, codes: torch.Tensor) -> list[dict[str, float]]:
         """Per component: fraction of symbols used and perplexity (as :meth:`ResidualVQ.usage` per level)."""

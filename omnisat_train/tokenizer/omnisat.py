@@ -277,9 +277,12 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
             # decode on the loaded 2-core machine.
             xn = np.zeros((b, horizon, lay.dim), dtype=np.float32)
             for g, dims in lay.groups.items():
-                c = codes[:, stream.index[g]].reshape(b * len(dims), -1)
-                ctrl = self.quantizers[g].decode_np(c).reshape(b, len(dims), -1)
-                xn[:, :, list(dims)] = self.splines[g].evaluate_np(ctrl, horizon)
+                # A DoF-major group's codes are one slice of the stream: a copy in C order, 10x faster than the
+                # fancy-index gather (whose result numpy lays out in column order).
+                span = stream.span[g]
+                c = (codes[:, span] if span is not None else codes[:, stream.index[g]]).reshape(b * len(dims), -1)
+                traj = self._decode_group_np(g, c, horizon).reshape(b, len(dims), -1)
+                xn[:, :, list(dims)] = traj.transpose(0, 2, 1)
             return torch.from_numpy(xn)
         x = torch.zeros(b, horizon, lay.dim, device=self.device)
         for g, dims in lay.groups.items():
@@ -292,6 +295,21 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
             where = slice(lo, hi) if list(dims) == list(range(lo, hi)) else list(dims)
             x[:, :, where] = self.splines[g].evaluate(ctrl, horizon)
         return x
+
+    def _decode_group_np(self, g: str, c: np.ndarray, horizon: int) -> np.ndarray:
+        """One group's codes ``[M, L]`` (-1 = missing) -> its DoFs' normalized trajectories ``[M, horizon]``. A KLT
+        group decodes with the quantizer's synthesis and the spline basis folded into one affine map (one float64
+        GEMM instead of two and a float32 round trip between them)."""
+        q = self.quantizers[g]
+        if not isinstance(q, ScalarKLT):
+            ctrl = q.decode_np(c)[:, None]  # [M, 1, N]
+            return self.splines[g].evaluate_np(ctrl, horizon)[:, :, 0]
+        # Made per call (an [N, N] x [N, H] product, microseconds), so it can never outlive a refit or a load.
+        w, m = q.decode_map(self.splines[g].basis_np(horizon).T)
+        k = np.where(c >= 0, c - q.num_symbols // 2, 0).astype(np.float64)
+        out = k @ w[: c.shape[1]]
+        out += m
+        return out.astype(np.float32)
 
     # -- public encode / decode -----------------------------------------------------------------------------
     @one_blas_thread()

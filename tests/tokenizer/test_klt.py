@@ -53,6 +53,24 @@ def test_scalar_klt_roundtrip_error_is_bounded_by_the_step():
         q.encode(torch.full((1, 8), float("nan")))
 
 
+@pytest.mark.parametrize("horizon", [30, 12, 45])
+def test_decode_folds_the_klt_and_the_spline_into_one_map(klt_tok, panda_chunks, horizon):
+    """The CPU decode's single product per group equals the quantizer's decode followed by the spline's, for a
+    missing code (-1) too, at the fitted horizon and at others; and the tokenizer's decode reads it."""
+    q, spline = klt_tok.quantizers["position"], klt_tok.splines["position"]
+    codes = klt_tok.encode_codes(panda_chunks, "panda")[:, :10]  # the first DoF's components
+    codes[::3, 7:] = -1
+    w, m = q.decode_map(spline.basis_np(horizon).T)
+    fused = np.where(codes >= 0, codes - q.num_symbols // 2, 0) @ w + m
+    two_step = spline.evaluate_np(q.decode_np(codes)[:, None], horizon)[:, :, 0]
+    np.testing.assert_allclose(fused, two_step, atol=2e-6)
+    ids = klt_tok.encode(panda_chunks, "panda")
+    x = klt_tok.stats["panda"].normalize(klt_tok.decode(ids, horizon, "panda"))
+    full = klt_tok.encode_codes(panda_chunks, "panda")
+    ref = spline.evaluate_np(q.decode_np(full[:, :30].reshape(-1, 10)).reshape(len(full), 3, 10), horizon)
+    np.testing.assert_allclose(x[:, :, :3], ref, atol=1e-5)
+
+
 def test_trajectory_metric_makes_components_orthonormal_in_the_decoded_chunk():
     from omnisat_train.tokenizer.bspline import BSpline
 
