@@ -15,7 +15,7 @@ from pathlib import Path
 import benchmarks.tokenizers
 from benchmarks.common import RESULTS, RunInfo
 from benchmarks.tokenizers import measure as measuring
-from benchmarks.tokenizers.data import DATASETS, load_or_skip
+from benchmarks.tokenizers.data import DATASETS, default_root, load_or_skip
 from benchmarks.tokenizers.methods import (
     consistency_run,
     fit_omnisat,
@@ -31,13 +31,6 @@ from benchmarks.tokenizers.methods import (
     throughput_run,
 )
 from benchmarks.tokenizers.report import merge_records, write_outputs
-
-
-def default_root() -> Path:
-    """The dev data next to the checkout (``../shared/data``) or, on a user's clone, the bundled test slices."""
-    repo = Path(__file__).resolve().parents[2]
-    shared = repo.parent / "shared" / "data"
-    return shared if shared.is_dir() else repo / "tests" / "data"
 
 
 def main() -> None:

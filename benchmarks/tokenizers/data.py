@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -9,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.common import RESULTS
 from omnisat_train.episodes import Episode, chunk_episodes, load_dev_dataset
 from omnisat_train.tokenizer.normalize import RunningStats
 
@@ -27,6 +29,25 @@ DATASETS: dict[str, dict[str, Any]] = {
     # smoke check only: 10-step episodes (no T = 30 window); 10 steps is the whole episode at 5 Hz
     "bridge": {"sources": ["bridge"], "T": 10, "stride": 2, "natural_T": 10},
 }
+
+
+def default_root() -> Path:
+    """The dev data next to the checkout (``../shared/data``) or, on a user's clone, the bundled test slices."""
+    repo = Path(__file__).resolve().parents[2]
+    shared = repo.parent / "shared" / "data"
+    return shared if shared.is_dir() else repo / "tests" / "data"
+
+
+def study_parser(module: str, doc: str, datasets: str, quick: str) -> argparse.ArgumentParser:
+    """The command line of a study over the dev datasets (``benchmarks.tokenizers.<module>``): ``--quick``,
+    ``--datasets``, ``--root`` (:func:`default_root` when left out: ``args.root`` is always a Path) and ``--out``."""
+    p = argparse.ArgumentParser(prog=f"python -m benchmarks.tokenizers.{module}", description=doc.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help=quick)
+    p.add_argument("--datasets", default=datasets)
+    p.add_argument("--root", type=Path, default=default_root(), help="dev data folder (default: ../shared/data, "
+                   "else tests/data)")  # fmt: skip
+    p.add_argument("--out", default=str(RESULTS))
+    return p
 
 
 def source_key(ep: Episode) -> str:

@@ -22,7 +22,6 @@ Writes ``tokenizer_entropy_bound.{json,md}`` to ``--out``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from itertools import pairwise, product
@@ -31,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import RESULTS, RunInfo, write_results
+from benchmarks.common import RunInfo, write_results
 
 FAST_SCALES = (2, 3, 5, 10, 20, 50)
 #: (control points, step) of each KLT family's points: N20 for the coarse errors, N30 (lower fit floor) for the fine.
@@ -175,18 +174,13 @@ def _table(records: list[dict[str, Any]], rows: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     from threadpoolctl import threadpool_limits
 
-    from benchmarks.tokenizers.__main__ import default_root
-    from benchmarks.tokenizers.data import load_or_skip
+    from benchmarks.tokenizers.data import load_or_skip, study_parser
 
-    p = argparse.ArgumentParser(prog="python -m benchmarks.tokenizers.entropy_bound", description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="robosuite only, three points per family")
-    p.add_argument("--datasets", default="robosuite,puma,myodm_wrist")
-    p.add_argument("--root", default=None, help="dev data folder (default: ../shared/data, else tests/data)")
-    p.add_argument("--out", default=str(RESULTS))
+    p = study_parser("entropy_bound", __doc__, "robosuite,puma,myodm_wrist", "robosuite only, three points per family")
     p.add_argument("--report-only", action="store_true", help="rewrite the tables from --out's JSON, fit nothing")
     a = p.parse_args(argv)
     info, t0 = RunInfo.start(), time.perf_counter()
-    root = Path(a.root) if a.root else default_root()
+    root = a.root
     names = ["robosuite"] if a.quick else a.datasets.split(",")
     fast = FAST_SCALES[2:5] if a.quick else FAST_SCALES
     klt = KLT_POINTS[2:5] if a.quick else KLT_POINTS

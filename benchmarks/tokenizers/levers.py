@@ -29,7 +29,6 @@ Writes ``tokenizer_levers.{json,md}`` to ``--out``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from collections.abc import Callable
@@ -39,7 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from benchmarks.common import RESULTS, RunInfo, write_results
+from benchmarks.common import RunInfo, write_results
 from benchmarks.tokenizers.entropy_bound import MATCHED_MAE, _at, cross_entropy_bits
 from omnisat_train.tokenizer.klt import ScalarKLT
 from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
@@ -347,17 +346,12 @@ def _table(result: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     from threadpoolctl import threadpool_limits
 
-    from benchmarks.tokenizers.__main__ import default_root
-    from benchmarks.tokenizers.data import load_or_skip
+    from benchmarks.tokenizers.data import load_or_skip, study_parser
 
-    p = argparse.ArgumentParser(prog="python -m benchmarks.tokenizers.levers", description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="robosuite only, two steps")
-    p.add_argument("--datasets", default="robosuite,puma,adroit_door,myodm_hand")
-    p.add_argument("--root", default=None, help="dev data folder (default: ../shared/data, else tests/data)")
-    p.add_argument("--out", default=str(RESULTS))
+    p = study_parser("levers", __doc__, "robosuite,puma,adroit_door,myodm_hand", "robosuite only, two steps")
     a = p.parse_args(argv)
     info, t0 = RunInfo.start(), time.perf_counter()
-    root = Path(a.root) if a.root else default_root()
+    root = a.root
     names = ["robosuite"] if a.quick else a.datasets.split(",")
     steps = QUICK_STEPS if a.quick else STEPS
     points: dict[str, dict[str, Any]] = {}
