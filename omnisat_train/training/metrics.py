@@ -235,6 +235,10 @@ class MetricsLogger:
             # Still a stable id, so a later resume with wandb on can pick the run up.
             self.run_id = run_id or _new_run_id()
             return
+        if os.environ.get("WANDB_MODE") == "":
+            # Exported but empty (`WANDB_MODE= python ...`): "not set" to resolve_wandb_mode, but wandb's own settings
+            # read the variable and reject "" (a pydantic error from inside wandb.init), so it goes.
+            del os.environ["WANDB_MODE"]
         import wandb
 
         self._run = wandb.init(

@@ -73,6 +73,14 @@ def test_offline_run_writes_its_files_and_the_jsonl_has_the_values(tmp_path, wan
     assert (offline / "files").is_dir()
 
 
+def test_an_exported_empty_wandb_mode_means_unset(tmp_path, wandb_env, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "")  # as `WANDB_MODE= accelerate launch ...` leaves it: wandb itself rejects ""
+    with MetricsLogger(tmp_path / "run") as logger:
+        assert logger.mode == "offline"
+        logger.log({"loss/total": 1.0}, step=1)
+    assert list((tmp_path / "run" / "wandb").glob(f"offline-run-*-{logger.run_id}"))
+
+
 def test_resume_keeps_the_run_id_and_drops_records_after_the_checkpoint(tmp_path, wandb_env):
     run_dir = tmp_path / "run"
     with MetricsLogger(run_dir) as first:
