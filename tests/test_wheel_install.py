@@ -59,6 +59,7 @@ def test_the_wheel_runs_the_tokenizer_demo_and_loads_the_mixtures(wheel_python, 
     out = _run(wheel_python, [str(script), "tokenizer", "demo", "--steps", "10", "--out", str(tmp_path / "tok")],
                tmp_path)  # fmt: skip
     assert "values/token" in out and (tmp_path / "tok" / "tokenizer_config.json").is_file()
+    assert "throughput (batch 4096, 30x7, best of 3): encode" in out
     code = "from omnisat_train.data.mixing import load_mixture; print(load_mixture('robot_human_4to1').target_ratios())"
     assert "'robot': 0.8" in _run(wheel_python, ["-c", code], tmp_path)
 

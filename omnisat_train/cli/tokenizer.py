@@ -13,6 +13,7 @@ import json
 import shlex
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -178,6 +179,12 @@ def run_fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _seconds(fn: Callable[[], object]) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
 def run_demo(args: argparse.Namespace) -> int:
     args.dataset, args.kind, args.key, args.layout, args.embodiment = None, "omnisat", None, "single_arm", "panda"
     args.chunk_len, args.fps = None, None
@@ -185,13 +192,13 @@ def run_demo(args: argparse.Namespace) -> int:
     print_report(tok)
     chunks = chunk_episodes(load_npz_episodes(args.npz), 30, 1)
     big = np.concatenate([chunks] * max(1, 4096 // len(chunks) + 1))[:4096]
-    t0 = time.perf_counter()
     ids = tok.encode(big, "panda")
-    t1 = time.perf_counter()
-    tok.decode(ids, 30, "panda")
-    t2 = time.perf_counter()
-    print(f"throughput (batch 4096, 30x7): encode {4096 / (t1 - t0):,.0f} chunks/s, "
-          f"decode {4096 / (t2 - t1):,.0f} chunks/s")  # fmt: skip
+    # Best of 3, as the benchmark reports it: a single first call also times one-off start-up (the encode's thread
+    # pool, numpy's first touches), 43k instead of 60k chunks/s on the 2-core dev machine.
+    enc = min(_seconds(lambda: tok.encode(big, "panda")) for _ in range(3))
+    dec = min(_seconds(lambda: tok.decode(ids, 30, "panda")) for _ in range(3))
+    print(f"throughput (batch 4096, 30x7, best of 3): encode {4096 / enc:,.0f} chunks/s, "
+          f"decode {4096 / dec:,.0f} chunks/s")  # fmt: skip
     print(f"saved to {args.out}")
     return 0
 
