@@ -110,22 +110,21 @@ class ScalarKLT(nn.Module):
         """Codes ``[M, l]`` with ``l <= dim`` (-1 = missing: contributes 0) -> items ``[M, dim]`` (float32)."""
         return torch.from_numpy(self.decode_np(codes.detach().cpu().numpy())).to(codes.device)
 
-    def decode_np(self, c: np.ndarray) -> np.ndarray:
-        """:meth:`decode` on a numpy ``[M, l]`` int array -> ``[M, dim]`` float32."""
+    def decode_np(self, c: np.ndarray, then: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`decode` on a numpy ``[M, l]`` int array -> ``[M, dim]`` float32. With ``then`` (``[dim, H]``, e.g. a
+        spline basis transposed) the items mapped by it, ``[M, H]``: the synthesis and ``then`` folded into one
+        float64 product (one GEMM instead of two, no float32 round trip between them)."""
         if c.shape[1] > self.dim:
             raise ValueError(f"{c.shape[1]} codes given, the quantizer has {self.dim} components")
+        synthesis = (self.synthesis if self.metric is not None else self.basis.T).cpu().numpy()
+        mean = self.mean.cpu().numpy()
+        if then is not None:  # per call ([dim, dim] x [dim, H], microseconds): it never outlives a refit or a load
+            synthesis, mean = synthesis @ then, mean @ then
         coef = np.zeros((len(c), self.dim))
         coef[:, : c.shape[1]] = np.where(c >= 0, (c - self.num_symbols // 2) * self.step, 0.0)
-        synthesis = self.synthesis if self.metric is not None else self.basis.T
-        out = coef @ synthesis.cpu().numpy() + self.mean.cpu().numpy()
+        out = coef @ synthesis
+        out += mean
         return out.astype(np.float32)
-
-    def decode_map(self, then: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The decode followed by a linear map ``items @ then`` (``then``: ``[dim, H]``, e.g. a spline basis
-        transposed) as one affine map of the integers: ``(k @ W + m)`` with ``k = code - num_symbols // 2`` (0 for a
-        missing code) equals ``decode(codes) @ then``. ``([dim, H], [H])`` float64: one GEMM instead of two."""
-        synthesis = (self.synthesis if self.metric is not None else self.basis.T).cpu().numpy()
-        return (self.step * synthesis) @ then, self.mean.cpu().numpy() @ then
 
     @torch.no_grad()
     def usage(self, codes: torch.Tensor) -> list[dict[str, float]]:

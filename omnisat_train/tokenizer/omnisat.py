@@ -298,18 +298,11 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
 
     def _decode_group_np(self, g: str, c: np.ndarray, horizon: int) -> np.ndarray:
         """One group's codes ``[M, L]`` (-1 = missing) -> its DoFs' normalized trajectories ``[M, horizon]``. A KLT
-        group decodes with the quantizer's synthesis and the spline basis folded into one affine map (one float64
-        GEMM instead of two and a float32 round trip between them)."""
-        q = self.quantizers[g]
-        if not isinstance(q, ScalarKLT):
-            ctrl = q.decode_np(c)[:, None]  # [M, 1, N]
-            return self.splines[g].evaluate_np(ctrl, horizon)[:, :, 0]
-        # Made per call (an [N, N] x [N, H] product, microseconds), so it can never outlive a refit or a load.
-        w, m = q.decode_map(self.splines[g].basis_np(horizon).T)
-        k = np.where(c >= 0, c - q.num_symbols // 2, 0).astype(np.float64)
-        out = k @ w[: c.shape[1]]
-        out += m
-        return out.astype(np.float32)
+        group folds its synthesis and the spline basis into one product (:meth:`ScalarKLT.decode_np` with ``then``)."""
+        q, spline = self.quantizers[g], self.splines[g]
+        if isinstance(q, ScalarKLT):
+            return q.decode_np(c, then=spline.basis_np(horizon).T)
+        return spline.evaluate_np(q.decode_np(c)[:, None], horizon)[:, :, 0]  # via [M, 1, N] control points
 
     # -- public encode / decode -----------------------------------------------------------------------------
     @one_blas_thread()

@@ -60,8 +60,7 @@ def test_decode_folds_the_klt_and_the_spline_into_one_map(klt_tok, panda_chunks,
     q, spline = klt_tok.quantizers["position"], klt_tok.splines["position"]
     codes = klt_tok.encode_codes(panda_chunks, "panda")[:, :10]  # the first DoF's components
     codes[::3, 7:] = -1
-    w, m = q.decode_map(spline.basis_np(horizon).T)
-    fused = np.where(codes >= 0, codes - q.num_symbols // 2, 0) @ w + m
+    fused = q.decode_np(codes, then=spline.basis_np(horizon).T)
     two_step = spline.evaluate_np(q.decode_np(codes)[:, None], horizon)[:, :, 0]
     np.testing.assert_allclose(fused, two_step, atol=2e-6)
     ids = klt_tok.encode(panda_chunks, "panda")
