@@ -104,11 +104,19 @@ def family_config(step: float, symbols: int | None = None) -> Any:
                    space="trajectory")  # fmt: skip
 
 
-def _fit(data: dict, cfg: Any, build: Callable[..., OmniSATTokenizer] = OmniSATTokenizer) -> OmniSATTokenizer:
+def _fit(data: dict, cfg: Any) -> OmniSATTokenizer:
+    """The benchmark's OmniSAT fit (:func:`~benchmarks.tokenizers.methods.fit_omnisat`: the train episodes)."""
+    from benchmarks.tokenizers.methods import fit_omnisat
+
+    return fit_omnisat(data, cfg)[0]
+
+
+def _fit_spatial(data: dict, cfg: Any) -> SpatialKLTTokenizer:
+    """The same fit, of the tokenizer with the DoFs rotated (``fit_tokenizer`` builds it with the rotations)."""
     from omnisat_train.tokenizer.fit import EmbodimentData, fit_tokenizer
 
     return fit_tokenizer([EmbodimentData(data["name"], [e.actions for e in data["train"]], data["layout"])], cfg,
-                         build, progress=False)  # fmt: skip
+                         SpatialKLTTokenizer.builder(dof_rotations(data)), progress=False)  # fmt: skip
 
 
 # -- the quantizer's values and codes, outside the tokenizer (for the decode and encode levers) ---------------------
@@ -209,7 +217,7 @@ def refit_levers(data: dict, step: float) -> dict[str, dict[str, float]]:
     """The levers that fit a different tokenizer: the KLT across DoFs, and the smaller alphabet (no clipping)."""
     emb, test, horizon = data["name"], data["test_chunks"], data["T"]
     out = {}
-    spatial = _fit(data, family_config(step), SpatialKLTTokenizer.builder(dof_rotations(data)))
+    spatial = _fit_spatial(data, family_config(step))
     codes = spatial.encode_codes(test, emb, clip=True)
     out["spatial KLT"] = point(data, spatial, codes, spatial.decode(spatial.bpe.encode(
         spatial.codes_to_symbols(codes, emb)), horizon, emb))
