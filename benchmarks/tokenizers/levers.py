@@ -261,18 +261,23 @@ def class_symbols(tok: OmniSATTokenizer, emb: str, codes: np.ndarray) -> tuple[n
     return sym, base
 
 
+def coder_windows(data: dict) -> np.ndarray:
+    """What a coder is fitted on: up to :data:`CODER_WINDOWS` stride-1 windows of the train episodes (a fixed pick)."""
+    from benchmarks.tokenizers.data import chunk_episodes
+
+    windows, _ = chunk_episodes(data["train"], data["T"], 1)
+    return windows[np.random.default_rng(0).permutation(len(windows))[:CODER_WINDOWS]]
+
+
 def coder_levers(data: dict) -> dict[str, dict[str, float]]:
     """At the default step: a fresh BPE, Unigram and the class alphabets over the same training symbol strings."""
     from tokenizers import Tokenizer, models, trainers
 
-    from benchmarks.tokenizers.data import chunk_episodes
     from omnisat_train.tokenizer.bpe import CodeBPE, symbols_to_strings
 
     emb = data["name"]
     tok = _fit(data, family_config(DEFAULT_STEP))
-    windows, _ = chunk_episodes(data["train"], data["T"], 1)
-    windows = windows[np.random.default_rng(0).permutation(len(windows))[:CODER_WINDOWS]]
-    tr_codes, te_codes = (tok.encode_codes(x, emb, clip=True) for x in (windows, data["test_chunks"]))
+    tr_codes, te_codes = (tok.encode_codes(x, emb, clip=True) for x in (coder_windows(data), data["test_chunks"]))
     tr, te = (tok.codes_to_symbols(c, emb) for c in (tr_codes, te_codes))
     a = tok.alphabet_size
     bpe = CodeBPE.train([tr], a, 2048)

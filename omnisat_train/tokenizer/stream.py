@@ -122,12 +122,21 @@ class CodeStream:
     def symbols(self, codes: np.ndarray) -> np.ndarray:
         """Stream-ordered codes ``[B, S]`` -> the base symbols the BPE reads, ``[B, S]``: the stream's symbols, or
         with ``end_of_dof`` each row's symbols first and -1 after its end."""
+        return self._symbols(codes, places=False)[0]
+
+    def symbols_and_places(self, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`symbols` and, per symbol, the stream position it stands for (an end-of-DoF symbol: the first
+        position of the run it replaces; -1 after a row's end): where in the stream a coder is."""
+        return self._symbols(codes, places=True)  # type: ignore[return-value]
+
+    def _symbols(self, codes: np.ndarray, places: bool) -> tuple[np.ndarray, np.ndarray | None]:
         # int32 / int16 temporaries in C order: half the memory traffic of int64, and no op walks a transposed view
         # (11 -> 4 ms for the 4096 x 181 throughput batch; docs/tokenizer.md, session 16).
         sym = codes.astype(np.int32)
         sym += self._lo32
+        where = np.broadcast_to(self._positions, sym.shape) if places else None
         if self.eod is None:
-            return sym
+            return sym, where
         # Per DoF, the places it spells out: up to its last non-zero code (a max over the DoF's places, every row at
         # once), and where that leaves a zero tail, its first place, which becomes the end-of-DoF symbol; the rest
         # of the tail is dropped. A DoF that cannot end early has no zero symbol (-1): its last code is "non-zero".
@@ -137,8 +146,13 @@ class CodeStream:
         keep = self._run_j <= last
         # Each row's kept symbols, in order, moved to its front (boolean indexing reads row-major): -1 after them.
         out = np.full_like(sym, -1)
-        out[self._positions < keep.sum(1, keepdims=True)] = sym[keep]
-        return out
+        front = self._positions < keep.sum(1, keepdims=True)
+        out[front] = sym[keep]
+        if where is None:
+            return out, None
+        at = np.full_like(sym, -1)
+        at[front] = where[keep]
+        return out, at
 
     def _spelled_out(self, flat: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Read the BPE's symbols back to the stream: ``[B, S]`` symbols (-1 where a row ran out) and the symbols

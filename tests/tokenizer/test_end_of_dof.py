@@ -61,14 +61,20 @@ def test_stream_symbols_round_trip_every_run_shape():
         codes[:, start : start + n] = np.where(np.arange(n)[None] >= n - tail[:, None], 256, codes[:, start : start + n])
     sym = stream.symbols(codes)
     lengths = (sym >= 0).sum(1)
+    same, places = stream.symbols_and_places(codes)
+    np.testing.assert_array_equal(same, sym)
     for row in range(0, 400, 37):  # the same rows spelled out one DoF at a time
-        expected = []
+        expected, where = [], []
         for start, n, zero in stream.runs:
             dof = list(codes[row, start : start + n] + stream.lo[start : start + n])
             while zero is not None and dof and dof[-1] == zero:
                 dof.pop()
             expected += dof + ([stream.eod] if len(dof) < n else [])
+            # Each symbol's stream position; an end-of-DoF symbol stands at the first position it replaces.
+            where += list(range(start, start + len(dof) + (len(dof) < n)))
         assert sym[row, : lengths[row]].tolist() == expected
+        assert places[row, : lengths[row]].tolist() == where
+    assert (places[sym < 0] == -1).all()
     assert (sym[np.arange(stream.length)[None] >= lengths[:, None]] == -1).all()  # symbols first, then -1
     back, repairs = stream.to_codes(sym[sym >= 0], lengths, np.zeros(400, dtype=np.int64))
     np.testing.assert_array_equal(back, codes)
