@@ -83,7 +83,6 @@ class PlaceDictionary:
         :meth:`~omnisat_train.tokenizer.stream.CodeStream.symbols_and_places` gives them): the strings of up to
         ``max_len`` symbols seen at least ``min_count`` times from their start place (every single symbol seen)."""
         rows, cols = np.nonzero(sym >= 0)
-        width = sym.shape[1]
         lengths = (sym >= 0).sum(1)
         # Level 1: every (place, symbol) seen; deeper levels only from strings that stayed frequent.
         node_of = -(place[rows, cols].astype(np.int64) + 1)  # the root "parent" of each start
