@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.common import RunInfo, write_results
-from benchmarks.tokenizers.entropy_bound import MATCHED_MAE
+from benchmarks.tokenizers.entropy_bound import MATCHED_MAE, cross_entropy_bits
 from benchmarks.tokenizers.levers import (
     DEFAULT_STEP,
     QUICK_STEPS,
@@ -259,9 +259,15 @@ def coder_points(data: dict, step: float) -> dict[str, dict[str, float]]:
     test = tok.encode_codes(data["test_chunks"], emb, clip=True)
     base = point(data, tok, test, decode_codes(tok, emb, test, data["T"]))
     out = {"default family": base}
-    tr_sym, tr_place = stream.symbols_and_places(tok.encode_codes(coder_windows(data), emb, clip=True))
+    train = tok.encode_codes(coder_windows(data), emb, clip=True)
+    tr_sym, tr_place = stream.symbols_and_places(train)
     te_sym, te_place = stream.symbols_and_places(test)
     same_error = {"mae_norm": base["mae_norm"]}
+    # What a coder that knows the place could reach: the entropy of the test codes under one categorical per stream
+    # position (memoryless), and split by whether the previous code was its position's most common one (round 3's
+    # context), in 11-bit tokens.
+    for label, context in (("ideal: memoryless per place", False), ("ideal: per place, previous code", True)):
+        out[label] = {"tokens": cross_entropy_bits(train, test, context=context) / np.log2(2048), **same_error}
     bpe = CodeBPE.train([tr_sym], tok.alphabet_size, 2048)
     out["BPE refit"] = {"tokens": float(np.mean([len(i) for i in bpe.encode(te_sym)])), **same_error}
     dof_start = np.zeros(stream.length, dtype=bool)
