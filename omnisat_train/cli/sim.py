@@ -29,7 +29,7 @@ def add_parser(sub: Any) -> None:
     d.set_defaults(func=demos)
     b = actions.add_parser("build", help="demos -> fitted VQ model -> action tokenizer -> shards")
     b.add_argument("--out", type=Path, default=Path("runs/metaworld"), help="work folder (reused: steps cached)")
-    b.add_argument("--tokenizer", default="omnisat", help="omnisat | omnisat_paper | fast | beast | binning")
+    b.add_argument("--tokenizer", default="omnisat", help="omnisat | omnisat_paper | omnisat_place | fast | beast | binning")
     b.add_argument("--no-images", action="store_true", help="state-only observations")
     b.add_argument("--state-bins", type=int, default=256, help="bins per state dimension (0: no state input)")
     b.add_argument("--state-digits", action="store_true",

@@ -28,7 +28,7 @@ from omnisat_train.sim.demos import CAMERA_KEY, EMBODIMENT, STATE_KEY, record_de
 from omnisat_train.sim.metaworld import ACTION_DIM, FPS
 
 #: Action tokenizers the benchmark compares, by name: (fit kind, config overrides / options).
-TOKENIZERS = ("omnisat", "omnisat_paper", "fast", "beast", "binning")
+TOKENIZERS = ("omnisat", "omnisat_paper", "omnisat_place", "fast", "beast", "binning")
 
 
 @dataclass(frozen=True)
@@ -120,6 +120,9 @@ def fit_tokenizer(name: str, episodes: list[np.ndarray], chunk_steps: int, out: 
         tok = fit_action_tokenizer("omnisat", data, preset("default", chunk_len=chunk_steps), progress=False)
     elif name == "omnisat_paper":
         tok = fit_action_tokenizer("omnisat", data, preset("paper", chunk_len=chunk_steps), progress=False)
+    elif name == "omnisat_place":  # the default with the place coder (docs/tokenizer.md, round 9)
+        cfg = preset("default", chunk_len=chunk_steps, coder="place")
+        tok = fit_action_tokenizer("omnisat", data, cfg, progress=False)
     elif name in ("fast", "beast", "binning"):
         tok = fit_action_tokenizer(name, data, None, chunk_len=chunk_steps, stride=max(1, chunk_steps // 4))
     else:

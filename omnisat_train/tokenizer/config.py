@@ -48,7 +48,7 @@ DEFAULT_EPOCHS = 2.0
 
 #: Fields added after format 1, with the value that reproduces the behaviour before they existed: left out of
 #: :meth:`OmniSATConfig.to_dict` (and the content hash) while they hold it, filled in when a saved file lacks them.
-LEGACY_FIELDS: dict[str, Any] = {"end_of_dof": False, "short_fit": "ridge", "knots": "uniform"}
+LEGACY_FIELDS: dict[str, Any] = {"end_of_dof": False, "short_fit": "ridge", "knots": "uniform", "coder": "bpe"}
 GROUP_LEGACY_FIELDS: dict[str, Any] = {"scalar_step": None, "klt_space": "control", "scalar_rounding": 0.5}
 
 
@@ -173,7 +173,12 @@ class OmniSATConfig:
     bpe_min_frequency: int = 2
     """Minimum pair frequency for a BPE merge."""
     bpe_train_chunks: int = 50_000
-    """Chunks whose code streams train the BPE merges."""
+    """Chunks whose code streams train the BPE merges (or the place coder's model)."""
+    coder: Literal["bpe", "place"] = "bpe"
+    """What turns the symbols into ids. ``bpe``: one id, one symbol string, anywhere. ``place``
+    (:mod:`~omnisat_train.tokenizer.place_coder`): a dictionary of ``bpe_vocab_size`` words per stream place, so
+    an id means a different string at each place; 10-30% fewer tokens at the same error on the dev sets
+    (docs/tokenizer.md, round 9), but one id no longer has one meaning for a policy's embedding to learn."""
 
     # --- fitting ---
     chunk_len: int = 30
@@ -244,6 +249,10 @@ class OmniSATConfig:
             raise ValueError(f"order must be 'dof_major' or 'level_major', got {self.order!r}")
         if self.end_of_dof and self.order != "dof_major":
             raise ValueError(f"end_of_dof needs order='dof_major' (got {self.order!r}); set end_of_dof=False")
+        if self.coder not in ("bpe", "place"):
+            raise ValueError(f"coder must be 'bpe' or 'place', got {self.coder!r}")
+        if self.coder == "place" and self.bpe_vocab_size is None:
+            raise ValueError("coder='place' needs bpe_vocab_size (its words per place)")
         if self.symbol_map not in ("group", "group_level"):
             raise ValueError(f"symbol_map must be 'group' or 'group_level', got {self.symbol_map!r}")
         if self.encoder not in ("identity", "mlp"):

@@ -25,6 +25,7 @@ from .bpe import CodeBPE
 from .config import OmniSATConfig
 from .layout import ActionLayout
 from .normalize import NormStats, RunningStats
+from .place_coder import PlaceDictionary
 from .rvq import ResidualVQ
 from .threads import one_blas_thread
 
@@ -200,7 +201,7 @@ def fit_tokenizer(
     with torch.random.fork_rng(devices=[]):  # a learned encoder's init is part of the seeded fit
         torch.manual_seed(cfg.seed)
         tok = build(cfg, layouts, stats).to(cfg.device)
-    if cfg.bpe_vocab_size is not None and cfg.bpe_vocab_size < tok.alphabet_size:
+    if cfg.coder == "bpe" and cfg.bpe_vocab_size is not None and cfg.bpe_vocab_size < tok.alphabet_size:
         raise ValueError(
             f"BPE vocab_size={cfg.bpe_vocab_size} is smaller than the base alphabet ({tok.alphabet_size} symbols); "
             "raise bpe_vocab_size or use symbol_map='group'"
@@ -269,13 +270,20 @@ def fit_tokenizer(
                 strict=True,
             )
         }
-        streams = []
+        streams = {}
         for n in names:
             if n_bpe[n] and train[n].num_windows(cfg.chunk_len):
                 chunks = train[n].sample(n_bpe[n], cfg.chunk_len, rng)
-                codes = tok._codes(torch.from_numpy(chunks).to(tok.device), n)
-                streams.append(tok.codes_to_symbols(codes, n))
-        tok.bpe = CodeBPE.train(streams, tok.alphabet_size, cfg.bpe_vocab_size, cfg.bpe_min_frequency)
+                streams[n] = tok._codes(torch.from_numpy(chunks).to(tok.device), n)
+        if cfg.coder == "place":  # one dictionary per embodiment: its stream's places
+            tok.place = {}
+            for n in names:
+                stream = tok._streams[n]
+                sym, place = stream.symbols_and_places(streams.get(n, np.zeros((0, stream.length), np.int64)))
+                tok.place[n] = PlaceDictionary.fit(sym, place, stream.next_place(tok.alphabet_size), cfg.bpe_vocab_size)
+        else:
+            symbols = [tok.codes_to_symbols(c, n) for n, c in streams.items()]
+            tok.bpe = CodeBPE.train(symbols, tok.alphabet_size, cfg.bpe_vocab_size, cfg.bpe_min_frequency)
 
     # 5. The fit report: held-out numbers per embodiment, codebook usage, timings.
     budget = {"steps": steps, "epochs": round(steps * cfg.batch_size / max(windows, 1), 3), "fit_windows": windows,

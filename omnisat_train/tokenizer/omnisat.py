@@ -48,6 +48,7 @@ from .layout import ActionLayout
 from .normalize import NormStats
 from .omnisat_files import OmniSATFilesMixin
 from .omnisat_metrics import OmniSATMetricsMixin
+from .place_coder import PlaceDictionary
 from .rvq import ResidualVQ
 from .stream import CodeStream, symbol_offsets
 from .threads import one_blas_thread
@@ -133,6 +134,8 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
         self._offsets, self.alphabet_size = symbol_offsets(self.group_names, config)
         self._streams = {name: CodeStream(lay, config, self._offsets, self.alphabet_size) for name, lay in layouts.items()}
         self.bpe = bpe
+        #: With ``config.coder == "place"``: each embodiment's place dictionary, instead of the BPE.
+        self.place: dict[str, PlaceDictionary] | None = None
         self.fit_report = fit_report or {}
         self._hash: str | None = None
         self._grammars: dict[str, PacketGrammar] = {}
@@ -149,7 +152,7 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
     @property
     def vocab_size(self) -> int:
         self._require_bpe()
-        return self.bpe.vocab_size
+        return self.bpe.vocab_size if self.place is None else int(self.config.bpe_vocab_size)
 
     def codes_per_chunk(self, embodiment: str | None = None) -> int:
         """Base symbols (RVQ codes) per chunk before BPE: coded DoFs × levels."""
@@ -160,6 +163,11 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
         :mod:`~omnisat_train.tokenizer.grammar`). The code stream does not depend on the horizon."""
         self._require_bpe()
         emb = self._embodiment(embodiment)
+        if emb not in self._grammars and self.place is not None:
+            nxt = self.place[emb].next_position()
+            self._grammars[emb] = PacketGrammar(
+                length=self._streams[emb].length, token_lengths=self.place[emb].id_lengths(), next_position=nxt
+            )
         if emb not in self._grammars:
             stream, bpe = self._streams[emb], self.bpe
             starts, lengths = bpe.token_starts, bpe.token_lengths
@@ -184,8 +192,15 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
         return embodiment
 
     def _require_bpe(self) -> None:
-        if self.bpe is None:
+        if self.bpe is None and self.place is None:
             raise RuntimeError("this tokenizer has no BPE model yet (fit() trains it)")
+
+    def _coder_encode(self, emb: str, codes: np.ndarray) -> list[list[int]]:
+        """Stream-ordered codes -> ids: the BPE over the symbols, or the place coder over symbols and places."""
+        stream = self._streams[emb]
+        if self.place is not None:
+            return self.place[emb].encode(*stream.symbols_and_places(codes))
+        return self.bpe.encode(stream.symbols(codes))
 
     def to(self, device: str | torch.device) -> OmniSATTokenizer:
         self.modules.to(device)
@@ -351,7 +366,9 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
         stream, step = self._streams[emb], ENCODE_PART_ROWS
         pieces = [(rows[i : i + step], x[i : i + step]) for rows, x in parts for i in range(0, len(rows), step)]
         if len(pieces) == 1:
-            spelled = [self.bpe.encode(stream.symbols(self._codes(pieces[0][1], emb)))]
+            spelled = [self._coder_encode(emb, self._codes(pieces[0][1], emb))]
+        elif self.place is not None:  # numpy under the GIL: nothing to overlap
+            spelled = [self._coder_encode(emb, self._codes(x, emb)) for _, x in pieces]
         else:
             with ThreadPoolExecutor(1, thread_name_prefix="omnisat-bpe") as pool:
                 futures = [pool.submit(self.bpe.encode, stream.symbols(self._codes(x, emb))) for _, x in pieces]
@@ -382,7 +399,8 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
         emb = self._embodiment(embodiment)
         horizon = as_horizon(horizon)
         flat, lengths = as_id_batch(ids)
-        codes, repairs = self._streams[emb].to_codes(*self.bpe.decode_arrays(flat, lengths))
+        coder = self.bpe if self.place is None else self.place[emb]
+        codes, repairs = self._streams[emb].to_codes(*coder.decode_arrays(flat, lengths))
         if strict and any(repairs):
             i = next(i for i, r in enumerate(repairs) if r)
             raise ValueError(

@@ -5,7 +5,8 @@ A saved tokenizer is a directory of json + safetensors (no pickle), written atom
 - ``tokenizer_config.json``: format version, class, the full :class:`OmniSATConfig`, the layouts, the content hash;
 - ``norm_stats.json``: the normalization of every embodiment;
 - ``codebooks.safetensors``: every tensor (RVQ codebooks, encoder / decoder weights);
-- ``bpe.json``: the BPE model over base symbols;
+- ``bpe.json``: the BPE model over base symbols, or with ``coder="place"`` ``place_coder.safetensors``: each
+  embodiment's place dictionary (:mod:`~omnisat_train.tokenizer.place_coder`);
 - ``fit_report.json``: the fit report (optional; not part of the id mapping nor of the hash).
 
 The methods live on :class:`~omnisat_train.tokenizer.omnisat.OmniSATTokenizer` through :class:`OmniSATFilesMixin`;
@@ -30,10 +31,13 @@ from .bpe import CodeBPE
 from .config import LEGACY_FIELDS, OmniSATConfig
 from .layout import ActionLayout
 from .normalize import NormStats
+from .place_coder import PlaceDictionary
 
 FORMAT_VERSION = 1
 #: The files a saved tokenizer must have (``fit_report.json`` is optional).
-REQUIRED_FILES = ("tokenizer_config.json", "norm_stats.json", "codebooks.safetensors", "bpe.json")
+REQUIRED_FILES = ("tokenizer_config.json", "norm_stats.json", "codebooks.safetensors")
+#: The coder's file, by ``OmniSATConfig.coder``.
+CODER_FILES = {"bpe": "bpe.json", "place": "place_coder.safetensors"}
 
 T = TypeVar("T", bound="OmniSATFilesMixin")
 
@@ -45,6 +49,11 @@ class OmniSATFilesMixin:
     def _tensors(self) -> dict[str, torch.Tensor]:
         sd = self.modules.state_dict()
         return {k: v.detach().cpu().contiguous() for k, v in sorted(sd.items())}
+
+    def _place_tensors(self) -> dict[str, torch.Tensor]:
+        if self.place is None:
+            return {}
+        return {k: torch.from_numpy(v) for n in sorted(self.place) for k, v in sorted(self.place[n].tensors(n).items())}
 
     def _config_dict(self) -> dict[str, Any]:
         return {
@@ -67,7 +76,11 @@ class OmniSATFilesMixin:
             for k, v in self._tensors().items():
                 h.update(k.encode())
                 h.update(v.numpy().tobytes())
-            h.update(self.bpe.to_str().encode())
+            if self.place is None:
+                h.update(self.bpe.to_str().encode())
+            for k, v in self._place_tensors().items():
+                h.update(k.encode())
+                h.update(v.numpy().tobytes())
             self._hash = h.hexdigest()
         return self._hash
 
@@ -75,8 +88,8 @@ class OmniSATFilesMixin:
         """A json-able summary: config, embodiments, norm stats, stream lengths, vocab, the fit report."""
         return {
             "format_version": FORMAT_VERSION,
-            "content_hash": self.content_hash if self.bpe else None,
-            "vocab_size": self.bpe.vocab_size if self.bpe else None,
+            "content_hash": self.content_hash if (self.bpe or self.place) else None,
+            "vocab_size": self.vocab_size if (self.bpe or self.place) else None,
             "alphabet_size": self.alphabet_size,
             "groups": self.group_names,
             "embodiments": {
@@ -102,7 +115,10 @@ class OmniSATFilesMixin:
                 json.dumps({n: self.stats[n].to_dict() for n in self.embodiments}, indent=1)
             )
             save_file(self._tensors(), str(tmp / "codebooks.safetensors"))
-            (tmp / "bpe.json").write_text(self.bpe.to_str())
+            if self.place is None:
+                (tmp / "bpe.json").write_text(self.bpe.to_str())
+            else:
+                save_file(self._place_tensors(), str(tmp / CODER_FILES["place"]))
             (tmp / "fit_report.json").write_text(json.dumps(self.fit_report, indent=1))
             from omnisat_train.tokenizer.model_card import write_tokenizer_card
 
@@ -146,11 +162,22 @@ class OmniSATFilesMixin:
         tensors = read_safetensors(codebooks_file, "pt")
         with malformed(codebooks_file, "codebooks"):
             tok.modules.load_state_dict(tensors, strict=True)
-        bpe_text = read_text(bpe_file)
-        # A truncated or overwritten file is named as JSON first, then as a BPE model.
-        read_json(bpe_file, text=bpe_text)
-        with malformed(bpe_file, "BPE model"):
-            tok.bpe = CodeBPE.from_str(bpe_text, tok.alphabet_size)
+        if config.coder == "place":
+            place_file = path / CODER_FILES["place"]
+            if not place_file.is_file():
+                raise FileNotFoundError(f"{path}: not an OmniSAT tokenizer directory (missing {[place_file.name]})")
+            arrays = {k: v.numpy() for k, v in read_safetensors(place_file, "pt").items()}
+            with malformed(place_file, "place coder"):
+                tok.place = {n: PlaceDictionary.from_tensors(arrays, n, tok._streams[n].next_place(tok.alphabet_size),
+                                                             int(config.bpe_vocab_size)) for n in tok.embodiments}  # fmt: skip
+        else:
+            if not bpe_file.is_file():
+                raise FileNotFoundError(f"{path}: not an OmniSAT tokenizer directory (missing {[bpe_file.name]})")
+            bpe_text = read_text(bpe_file)
+            # A truncated or overwritten file is named as JSON first, then as a BPE model.
+            read_json(bpe_file, text=bpe_text)
+            with malformed(bpe_file, "BPE model"):
+                tok.bpe = CodeBPE.from_str(bpe_text, tok.alphabet_size)
         if tok.content_hash != cfg.get("content_hash"):
             raise ValueError(f"{path}: content hash mismatch (files changed or corrupted since save)")
         return tok.to(device)

@@ -119,6 +119,17 @@ class CodeStream:
         # For the grammar: where an end-of-DoF jumps to (the DoF's end; -1 where the DoF cannot end early).
         self.run_end = np.where(zero >= 0, self._run_stop, -1).astype(np.int64)
 
+    def next_place(self, alphabet_size: int) -> np.ndarray:
+        """``[length, alphabet_size]``: the stream position after base symbol ``s`` read at position ``p`` (``p + 1``,
+        or for the end-of-DoF symbol the DoF's end; ``length``: the stream is complete), -1 where ``s`` is not valid
+        at ``p``: the automaton the place coder's words follow."""
+        out = np.full((self.length, alphabet_size), -1, dtype=np.int64)
+        for p in range(self.length):
+            out[p, self.lo[p] : self.hi[p]] = p + 1
+            if self.eod is not None and self.run_end[p] >= 0:
+                out[p, self.eod] = self.run_end[p]
+        return out
+
     def symbols(self, codes: np.ndarray) -> np.ndarray:
         """Stream-ordered codes ``[B, S]`` -> the base symbols the BPE reads, ``[B, S]``: the stream's symbols, or
         with ``end_of_dof`` each row's symbols first and -1 after its end."""

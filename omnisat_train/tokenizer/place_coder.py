@@ -1,0 +1,288 @@
+"""The place coder (``OmniSATConfig.coder = "place"``): a variable-to-fixed code whose words depend on their place.
+
+BPE gives every id one meaning everywhere; most of what it then spends goes on not knowing where in the stream a
+symbol sits (a low KLT component is wide, a high one narrow: docs/tokenizer.md, round 9). The place coder knows:
+
+- every stream place ``p`` has its own dictionary of up to ``vocab`` symbol strings starting there: every symbol
+  valid at ``p`` (so any stream is codable) and the most probable longer strings under a memoryless model, one
+  categorical per place fitted on training streams (Tunstall's rule, found best-first);
+- an id is a word's rank at its place (0: the most probable), so one id means a different string at each place;
+- encoding takes the longest word at the current place, then continues at the place after it (an end-of-DoF symbol
+  jumps to the next DoF): the place is always known from the ids before, which is what the decode and the packet
+  grammar follow.
+
+One dictionary per embodiment (its stream's places). Stored in ``place_coder.safetensors``: per embodiment each
+word's parent word (-1: a single symbol), last symbol and start place, in id order per place.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class PlaceDictionary:
+    """One embodiment's words. Word ``n`` is word ``parent[n]`` (-1: none) followed by ``symbol[n]``, starting at
+    place ``start[n]``, with id ``word[n]`` there; ``places`` is the stream length."""
+
+    parent: np.ndarray
+    symbol: np.ndarray
+    start: np.ndarray
+    word: np.ndarray
+    places: int
+    vocab: int
+    next_place: np.ndarray
+    """``[places, alphabet]``: the place after a symbol read at a place (``places``: the stream's end; -1: the
+    symbol is not valid there)."""
+    _derived: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        n, a = len(self.parent), self.next_place.shape[1]
+        if not (len(self.symbol) == len(self.start) == len(self.word) == n):
+            raise ValueError("PlaceDictionary: parent / symbol / start / word lengths differ")
+        has = self.parent >= 0
+        if (self.parent[has] >= np.flatnonzero(has)).any():
+            raise ValueError("PlaceDictionary: a word's parent must come before it")
+        if n and (self.word.min() < 0 or self.word.max() >= self.vocab or self.symbol.min() < 0
+                  or self.symbol.max() >= a or self.start.min() < 0 or self.start.max() >= self.places):  # fmt: skip
+            raise ValueError("PlaceDictionary: ids, symbols or places out of range")
+        # Per word: its length and its end place (next_place followed from its start), a level at a time.
+        depth, end = np.zeros(n, dtype=np.int64), np.full(n, -2, dtype=np.int64)
+        ready = ~has
+        depth[ready], end[ready] = 1, self.next_place[self.start[ready], self.symbol[ready]]
+        done = ready
+        while not done.all():
+            ready = ~done & done[np.maximum(self.parent, 0)]
+            at = end[self.parent[ready]]
+            depth[ready] = depth[self.parent[ready]] + 1
+            end[ready] = np.where((at >= 0) & (at < self.places), self.next_place[np.clip(at, 0, self.places - 1),
+                                                                                  self.symbol[ready]], -1)  # fmt: skip
+            done = done | ready
+        if (end < 0).any():
+            raise ValueError("PlaceDictionary: a word holds a symbol not valid at its place")
+        table = np.full((self.places + 1, self.vocab), -1, dtype=np.int64)
+        table[self.start, self.word] = np.arange(n)
+        if (np.bincount(self.start * self.vocab + self.word, minlength=1) > 1).any():
+            raise ValueError("PlaceDictionary: two words with the same id at one place")
+        symbols = np.zeros((n, int(depth.max(initial=1))), dtype=np.int64)
+        node = np.arange(n)
+        for k in range(symbols.shape[1]):  # fill from each word's last symbol back
+            live = node >= 0
+            col = depth - 1 - k
+            ok = live & (col >= 0)
+            symbols[np.flatnonzero(ok), col[ok]] = self.symbol[node[ok]]
+            node = np.where(ok, self.parent[np.maximum(node, 0)], -1)
+        self._derived.update(depth=depth, end=end, table=table, symbols=symbols)
+        key = np.where(self.parent >= 0, self.parent * a + self.symbol, -(self.start + 1) * a - self.symbol)
+        self._derived["index"] = _HashIndex(key)
+
+    # -- fitting --------------------------------------------------------------------------------------------
+    @classmethod
+    def fit(cls, sym: np.ndarray, place: np.ndarray, next_place: np.ndarray, vocab: int) -> PlaceDictionary:
+        """Tunstall's words from training rows ``sym`` / ``place`` ``[B, S]`` (-1 after a row's end, as
+        :meth:`~omnisat_train.tokenizer.stream.CodeStream.symbols_and_places` gives them)."""
+        places, alphabet = next_place.shape
+        valid = next_place >= 0
+        if (valid.sum(1) > vocab).any():
+            raise ValueError(f"place coder: a place has more valid symbols ({valid.sum(1).max()}) than vocab={vocab}")
+        ok = sym >= 0
+        counts = np.zeros((places, alphabet))
+        np.add.at(counts, (place[ok], sym[ok]), 1.0)
+        if (counts[~valid] > 0).any():
+            raise ValueError("place coder: a training symbol is not valid at its place")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            logp = np.log(counts / counts.sum(1, keepdims=True))  # -inf: never seen there
+        ranked = [np.flatnonzero(counts[q] > 0)[np.argsort(-counts[q][counts[q] > 0], kind="stable")]
+                  for q in range(places)]  # fmt: skip
+        parent, symbol, start, score, depths = [], [], [], [], []
+
+        def add(par: int, s: int, p0: int, lp: float) -> int:
+            parent.append(par), symbol.append(s), start.append(p0), score.append(lp)
+            depths.append(1 if par < 0 else depths[par] + 1)
+            return len(parent) - 1
+
+        for p0 in range(places):
+            singles = np.flatnonzero(valid[p0])
+            heap: list[tuple[float, int, int, float, int, int]] = []
+            tick = 0
+            for s in singles.tolist():  # every valid symbol is a word: any stream is codable
+                node = add(-1, s, p0, float(logp[p0, s]))
+                q = int(next_place[p0, s])
+                if counts[p0, s] > 0 and q < places and len(ranked[q]):
+                    # heap items: (-log p, tiebreak, parent word, its log p, place, rank among its symbols)
+                    heapq.heappush(heap, (-(logp[p0, s] + logp[q, ranked[q][0]]), tick, node, float(logp[p0, s]), q, 0))
+                    tick += 1
+            # Longer words, most probable first; a node's children come one at a time (the next sibling is pushed
+            # when one is popped), so each word costs two heap pushes, not one per symbol.
+            for _ in range(vocab - len(singles)):
+                if not heap:
+                    break
+                neg, _, par, plp, q, r = heapq.heappop(heap)
+                s = int(ranked[q][r])
+                node = add(par, s, p0, -neg)
+                if r + 1 < len(ranked[q]):
+                    heapq.heappush(heap, (-(plp + logp[q, ranked[q][r + 1]]), tick, par, plp, q, r + 1))
+                    tick += 1
+                nq = int(next_place[q, s])
+                if nq < places and len(ranked[nq]):
+                    heapq.heappush(heap, (neg - logp[nq, ranked[nq][0]], tick, node, -neg, nq, 0))
+                    tick += 1
+        parent_a, symbol_a, start_a = (np.asarray(x, dtype=np.int64) for x in (parent, symbol, start))
+        score_a = np.asarray(score)
+        # Ids by rank at each place: the most probable first (a word is never more probable than its prefix, and
+        # the shorter goes first on a tie); symbols never seen there last, in symbol order.
+        depth = np.asarray(depths, dtype=np.int64)
+        order = np.lexsort((symbol_a, depth, -np.nan_to_num(score_a, neginf=-1e300), start_a))
+        first = np.searchsorted(start_a[order], start_a[order])
+        word = np.empty(len(order), dtype=np.int64)
+        word[order] = np.arange(len(order)) - first
+        return cls(parent_a, symbol_a, start_a, word, places, vocab, next_place)
+
+    # -- encode / decode ------------------------------------------------------------------------------------
+    def _lookup(self, key: np.ndarray) -> np.ndarray:
+        return self._derived["index"].get(key)
+
+    def encode(self, sym: np.ndarray, place: np.ndarray) -> list[list[int]]:
+        """Ids per row of ``sym`` / ``place`` ``[B, S]``: the longest word at each place, left to right.
+
+        The longest word from *every* position is found first, all at once (a trie walk whose batch shrinks as
+        words end), then each row hops from word to word: a few large array operations instead of a walk per token
+        (3-4x faster on the throughput batch)."""
+        alphabet = self.next_place.shape[1]
+        b, width = sym.shape
+        lengths = (sym >= 0).sum(1)
+        rows, cols = np.nonzero(sym >= 0)
+        node = self._lookup(-(place[rows, cols].astype(np.int64) + 1) * alphabet - sym[rows, cols])
+        if (node < 0).any():
+            k = np.flatnonzero(node < 0)[0]
+            raise ValueError(f"place coder: symbol {sym[rows[k], cols[k]]} is not valid at place {place[rows[k], cols[k]]}")
+        depth = np.ones(len(rows), dtype=np.int64)
+        act = np.flatnonzero(cols + 1 < lengths[rows])
+        while len(act):
+            child = self._lookup(node[act] * alphabet + sym[rows[act], cols[act] + depth[act]])
+            hit = child >= 0
+            act = act[hit]
+            node[act] = child[hit]
+            depth[act] += 1
+            act = act[cols[act] + depth[act] < lengths[rows[act]]]
+        word = np.full((b, width), -1, dtype=np.int64)
+        hop = np.zeros((b, width), dtype=np.int64)
+        word[rows, cols], hop[rows, cols] = self.word[node], depth
+        # Each row from its first symbol, one word at a time.
+        pos = np.zeros(b, dtype=np.int64)
+        out_rows, out_ids = [], []
+        live = np.flatnonzero(lengths > 0)
+        while len(live):
+            at = pos[live]
+            out_rows.append(live)
+            out_ids.append(word[live, at])
+            pos[live] = at + hop[live, at]
+            live = live[pos[live] < lengths[live]]
+        if not out_rows:
+            return [[] for _ in range(b)]
+        r, ids = np.concatenate(out_rows), np.concatenate(out_ids)
+        order = np.argsort(r, kind="stable")  # each row's ids in the order they were made
+        return [x.tolist() for x in np.split(ids[order], np.cumsum(np.bincount(r, minlength=b))[:-1])]
+
+    def decode_arrays(self, flat: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ids of every row back to back (``lengths[i]`` for row ``i``) -> ``(symbols back to back, symbols per row,
+        ids dropped per row)``, what :meth:`~omnisat_train.tokenizer.stream.CodeStream.to_codes` reads. An id that
+        is no word at its place (or comes after a full packet) ends the row: it and the ids after it are dropped."""
+        b = len(lengths)
+        table, end, depth = self._derived["table"], self._derived["end"], self._derived["depth"]
+        starts = np.cumsum(lengths) - lengths
+        at = np.zeros(b, dtype=np.int64)  # current place per row
+        ok = np.ones(b, dtype=bool)
+        nodes = np.full((b, int(lengths.max(initial=0))), -1, dtype=np.int64)
+        for k in range(nodes.shape[1]):
+            live = np.flatnonzero(ok & (k < lengths))
+            if not len(live):
+                break
+            v = flat[starts[live] + k].astype(np.int64)
+            node = np.where((v >= 0) & (v < self.vocab), table[at[live], np.clip(v, 0, self.vocab - 1)], -1)
+            bad = node < 0
+            ok[live[bad]] = False
+            good = live[~bad]
+            nodes[good, k] = node[~bad]
+            at[good] = end[node[~bad]]
+        used = (nodes >= 0).sum(1)
+        dropped = lengths - used
+        picked = nodes[nodes >= 0]  # row-major: each row's words in order
+        width = depth[picked]
+        syms = self._derived["symbols"][picked]
+        flat_sym = syms[np.arange(syms.shape[1])[None] < width[:, None]]
+        per_row = np.bincount(np.repeat(np.arange(b), used), weights=width, minlength=b).astype(np.int64)
+        return flat_sym, per_row, dropped
+
+    def next_position(self) -> np.ndarray:
+        """``[places + 1, vocab]``: the place after id ``v`` read at place ``p`` (-1: no word), for the grammar."""
+        table = self._derived["table"]
+        return np.where(table >= 0, self._derived["end"][np.maximum(table, 0)], -1)
+
+    def id_lengths(self) -> np.ndarray:
+        """``[vocab]``: per id, the longest word it stands for at any place (the grammar's token lengths)."""
+        out = np.zeros(self.vocab, dtype=np.int64)
+        np.maximum.at(out, self.word, self._derived["depth"])
+        return out
+
+    @classmethod
+    def from_tensors(cls, t: dict[str, np.ndarray], prefix: str, next_place: np.ndarray, vocab: int) -> PlaceDictionary:
+        """The inverse of :meth:`tensors` (checked: a malformed table raises ``ValueError``)."""
+        get = lambda k: np.asarray(t[f"{prefix}.{k}"], dtype=np.int64)  # noqa: E731
+        return cls(get("parent"), get("symbol"), get("start"), get("word"), next_place.shape[0], vocab, next_place)
+
+    def tensors(self, prefix: str) -> dict[str, np.ndarray]:
+        return {f"{prefix}.parent": self.parent.astype(np.int64), f"{prefix}.symbol": self.symbol.astype(np.int64),
+                f"{prefix}.start": self.start.astype(np.int64), f"{prefix}.word": self.word.astype(np.int64)}  # fmt: skip
+
+    @property
+    def words(self) -> int:
+        return len(self.parent)
+
+    def spell(self, word: int) -> list[int]:
+        """The symbols of word ``word`` (an index into the tables, not an id)."""
+        return self._derived["symbols"][word, : self._derived["depth"][word]].tolist()
+
+
+class _HashIndex:
+    """``key -> position`` of distinct int64 keys, -1 where absent: open addressing with linear probing at load
+    <= 1/4, every query of a batch probed at once. (A binary search over the sorted keys, 19 cache misses per query
+    for 0.37M words, was 60% of the encode.)"""
+
+    def __init__(self, keys: np.ndarray) -> None:
+        size = 1 << max(4, int(np.ceil(np.log2(max(len(keys), 1) * 4))))
+        self.mask = size - 1
+        self.keys = np.full(size, np.iinfo(np.int64).min, dtype=np.int64)  # never a key: empty
+        self.values = np.full(size, -1, dtype=np.int64)
+        slot = self._hash(keys)
+        todo = np.arange(len(keys))
+        while len(todo):  # place each key at its first free slot; colliding keys retry one slot on
+            s = slot[todo]
+            free = self.values[s] < 0
+            first = np.zeros(len(todo), dtype=bool)
+            first[np.unique(s, return_index=True)[1]] = True  # one key per slot per round
+            put = free & first
+            self.keys[s[put]], self.values[s[put]] = keys[todo[put]], todo[put]
+            slot[todo[~put]] = (s[~put] + 1) & self.mask
+            todo = todo[~put]
+
+    def _hash(self, keys: np.ndarray) -> np.ndarray:
+        return ((keys.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(40)).astype(np.int64) & self.mask
+
+    def get(self, keys: np.ndarray) -> np.ndarray:
+        keys = np.asarray(keys, dtype=np.int64)
+        out = np.full(len(keys), -1, dtype=np.int64)
+        slot = self._hash(keys)
+        todo = np.arange(len(keys))
+        while len(todo):
+            s = slot[todo]
+            k = self.keys[s]
+            hit = k == keys[todo]
+            out[todo[hit]] = self.values[s[hit]]
+            go_on = ~hit & (self.values[s] >= 0)  # an occupied slot of another key: probe the next
+            slot[todo[go_on]] = (s[go_on] + 1) & self.mask
+            todo = todo[go_on]
+        return out
