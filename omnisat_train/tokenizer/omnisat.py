@@ -164,10 +164,7 @@ class OmniSATTokenizer(OmniSATMetricsMixin, OmniSATFilesMixin):
         self._require_bpe()
         emb = self._embodiment(embodiment)
         if emb not in self._grammars and self.place is not None:
-            nxt = self.place[emb].next_position()
-            self._grammars[emb] = PacketGrammar(
-                length=self._streams[emb].length, token_lengths=self.place[emb].id_lengths(), next_position=nxt
-            )
+            self._grammars[emb] = self.place[emb].grammar()
         if emb not in self._grammars:
             stream, bpe = self._streams[emb], self.bpe
             starts, lengths = bpe.token_starts, bpe.token_lengths

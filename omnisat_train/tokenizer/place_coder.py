@@ -1,18 +1,21 @@
 """The place coder (``OmniSATConfig.coder = "place"``): a variable-to-fixed code whose words depend on their place.
 
-BPE gives every id one meaning everywhere; most of what it then spends goes on not knowing where in the stream a
+BPE gives every id one meaning everywhere; much of what it then spends goes on not knowing where in the stream a
 symbol sits (a low KLT component is wide, a high one narrow: docs/tokenizer.md, round 9). The place coder knows:
 
-- every stream place ``p`` has its own dictionary of up to ``vocab`` symbol strings starting there: every symbol
-  valid at ``p`` (so any stream is codable) and the most probable longer strings under a memoryless model, one
-  categorical per place fitted on training streams (Tunstall's rule, found best-first);
+- every stream place ``p`` has its own dictionary of up to ``vocab - 1`` symbol strings starting there: every
+  symbol the training streams had at ``p``, then the most probable longer strings under a memoryless model (one
+  categorical per place, fitted on those streams: Tunstall's rule, found best-first);
 - an id is a word's rank at its place (0: the most probable), so one id means a different string at each place;
+- the last id is the escape: a symbol valid at ``p`` that training never had there is written as the escape and
+  the symbol itself (two ids), so every stream is codable without spending ids on symbols that almost never come;
 - encoding takes the longest word at the current place, then continues at the place after it (an end-of-DoF symbol
   jumps to the next DoF): the place is always known from the ids before, which is what the decode and the packet
-  grammar follow.
+  grammar follow (:meth:`PlaceDictionary.grammar`: places ``0 .. S-1``, "escaped at ``p``" ``S + p``, the end
+  ``2 S``).
 
 One dictionary per embodiment (its stream's places). Stored in ``place_coder.safetensors``: per embodiment each
-word's parent word (-1: a single symbol), last symbol and start place, in id order per place.
+word's parent word (-1: a single symbol), last symbol, start place and id.
 """
 
 from __future__ import annotations
@@ -22,11 +25,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .grammar import PacketGrammar
+
 
 @dataclass
 class PlaceDictionary:
     """One embodiment's words. Word ``n`` is word ``parent[n]`` (-1: none) followed by ``symbol[n]``, starting at
-    place ``start[n]``, with id ``word[n]`` there; ``places`` is the stream length."""
+    place ``start[n]``, with id ``word[n]`` there (``< vocab - 1``: the last id is the escape); ``places`` is the
+    stream length."""
 
     parent: np.ndarray
     symbol: np.ndarray
@@ -46,7 +52,7 @@ class PlaceDictionary:
         has = self.parent >= 0
         if (self.parent[has] >= np.flatnonzero(has)).any():
             raise ValueError("PlaceDictionary: a word's parent must come before it")
-        if n and (self.word.min() < 0 or self.word.max() >= self.vocab or self.symbol.min() < 0
+        if n and (self.word.min() < 0 or self.word.max() >= self.vocab - 1 or self.symbol.min() < 0
                   or self.symbol.max() >= a or self.start.min() < 0 or self.start.max() >= self.places):  # fmt: skip
             raise ValueError("PlaceDictionary: ids, symbols or places out of range")
         # Per word: its length and its end place (next_place followed from its start), a level at a time.
@@ -86,8 +92,9 @@ class PlaceDictionary:
         :meth:`~omnisat_train.tokenizer.stream.CodeStream.symbols_and_places` gives them)."""
         places, alphabet = next_place.shape
         valid = next_place >= 0
-        if (valid.sum(1) > vocab).any():
-            raise ValueError(f"place coder: a place has more valid symbols ({valid.sum(1).max()}) than vocab={vocab}")
+        if alphabet >= vocab:
+            raise ValueError(f"place coder: the alphabet ({alphabet} symbols) must be smaller than vocab={vocab} "
+                             "(an escaped symbol is written as its own id)")  # fmt: skip
         ok = sym >= 0
         counts = np.zeros((places, alphabet))
         np.add.at(counts, (place[ok], sym[ok]), 1.0)
@@ -105,19 +112,19 @@ class PlaceDictionary:
             return len(parent) - 1
 
         for p0 in range(places):
-            singles = np.flatnonzero(valid[p0])
+            singles = ranked[p0]  # every symbol seen at p0 (most frequent first); the rest escape
             heap: list[tuple[float, int, int, float, int, int]] = []
             tick = 0
-            for s in singles.tolist():  # every valid symbol is a word: any stream is codable
+            for s in singles[: vocab - 1].tolist():
                 node = add(-1, s, p0, float(logp[p0, s]))
                 q = int(next_place[p0, s])
-                if counts[p0, s] > 0 and q < places and len(ranked[q]):
+                if q < places and len(ranked[q]):
                     # heap items: (-log p, tiebreak, parent word, its log p, place, rank among its symbols)
                     heapq.heappush(heap, (-(logp[p0, s] + logp[q, ranked[q][0]]), tick, node, float(logp[p0, s]), q, 0))
                     tick += 1
             # Longer words, most probable first; a node's children come one at a time (the next sibling is pushed
             # when one is popped), so each word costs two heap pushes, not one per symbol.
-            for _ in range(vocab - len(singles)):
+            for _ in range(vocab - 1 - min(len(singles), vocab - 1)):
                 if not heap:
                     break
                 neg, _, par, plp, q, r = heapq.heappop(heap)
@@ -133,9 +140,9 @@ class PlaceDictionary:
         parent_a, symbol_a, start_a = (np.asarray(x, dtype=np.int64) for x in (parent, symbol, start))
         score_a = np.asarray(score)
         # Ids by rank at each place: the most probable first (a word is never more probable than its prefix, and
-        # the shorter goes first on a tie); symbols never seen there last, in symbol order.
+        # the shorter goes first on a tie).
         depth = np.asarray(depths, dtype=np.int64)
-        order = np.lexsort((symbol_a, depth, -np.nan_to_num(score_a, neginf=-1e300), start_a))
+        order = np.lexsort((symbol_a, depth, -score_a, start_a))
         first = np.searchsorted(start_a[order], start_a[order])
         word = np.empty(len(order), dtype=np.int64)
         word[order] = np.arange(len(order)) - first
@@ -144,6 +151,11 @@ class PlaceDictionary:
     # -- encode / decode ------------------------------------------------------------------------------------
     def _lookup(self, key: np.ndarray) -> np.ndarray:
         return self._derived["index"].get(key)
+
+    @property
+    def escape(self) -> int:
+        """The id that writes the next symbol as its own id (a symbol training never had at this place)."""
+        return self.vocab - 1
 
     def encode(self, sym: np.ndarray, place: np.ndarray) -> list[list[int]]:
         """Ids per row of ``sym`` / ``place`` ``[B, S]``: the longest word at each place, left to right.
@@ -155,12 +167,13 @@ class PlaceDictionary:
         b, width = sym.shape
         lengths = (sym >= 0).sum(1)
         rows, cols = np.nonzero(sym >= 0)
-        node = self._lookup(-(place[rows, cols].astype(np.int64) + 1) * alphabet - sym[rows, cols])
-        if (node < 0).any():
-            k = np.flatnonzero(node < 0)[0]
-            raise ValueError(f"place coder: symbol {sym[rows[k], cols[k]]} is not valid at place {place[rows[k], cols[k]]}")
+        at = place[rows, cols].astype(np.int64)
+        if len(rows) and (self.next_place[at, sym[rows, cols]] < 0).any():
+            k = np.flatnonzero(self.next_place[at, sym[rows, cols]] < 0)[0]
+            raise ValueError(f"place coder: symbol {sym[rows[k], cols[k]]} is not valid at place {at[k]}")
+        node = self._lookup(-(at + 1) * alphabet - sym[rows, cols])
         depth = np.ones(len(rows), dtype=np.int64)
-        act = np.flatnonzero(cols + 1 < lengths[rows])
+        act = np.flatnonzero((node >= 0) & (cols + 1 < lengths[rows]))
         while len(act):
             child = self._lookup(node[act] * alphabet + sym[rows[act], cols[act] + depth[act]])
             hit = child >= 0
@@ -168,65 +181,93 @@ class PlaceDictionary:
             node[act] = child[hit]
             depth[act] += 1
             act = act[cols[act] + depth[act] < lengths[rows[act]]]
-        word = np.full((b, width), -1, dtype=np.int64)
+        word = np.full((b, width), -1, dtype=np.int64)  # -1: escape the symbol
         hop = np.zeros((b, width), dtype=np.int64)
-        word[rows, cols], hop[rows, cols] = self.word[node], depth
-        # Each row from its first symbol, one word at a time.
+        word[rows, cols] = np.where(node >= 0, self.word[np.maximum(node, 0)], -1)
+        hop[rows, cols] = depth
+        # Each row from its first symbol, one word (or an escape and its symbol) at a time.
         pos = np.zeros(b, dtype=np.int64)
         out_rows, out_ids = [], []
         live = np.flatnonzero(lengths > 0)
         while len(live):
-            at = pos[live]
-            out_rows.append(live)
-            out_ids.append(word[live, at])
-            pos[live] = at + hop[live, at]
+            here = pos[live]
+            w = word[live, here]
+            esc = w < 0
+            out_rows += [live, live[esc]]
+            out_ids += [np.where(esc, self.escape, w), sym[live[esc], here[esc]].astype(np.int64)]
+            pos[live] = here + hop[live, here]
             live = live[pos[live] < lengths[live]]
         if not out_rows:
             return [[] for _ in range(b)]
         r, ids = np.concatenate(out_rows), np.concatenate(out_ids)
-        order = np.argsort(r, kind="stable")  # each row's ids in the order they were made
+        # Each row's ids in the order they were made: per hop, the word (or escape) before the escaped symbol.
+        seq = np.concatenate([np.full(len(x), i) for i, x in enumerate(out_rows)])
+        order = np.lexsort((seq, r))
         return [x.tolist() for x in np.split(ids[order], np.cumsum(np.bincount(r, minlength=b))[:-1])]
 
     def decode_arrays(self, flat: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Ids of every row back to back (``lengths[i]`` for row ``i``) -> ``(symbols back to back, symbols per row,
         ids dropped per row)``, what :meth:`~omnisat_train.tokenizer.stream.CodeStream.to_codes` reads. An id that
-        is no word at its place (or comes after a full packet) ends the row: it and the ids after it are dropped."""
+        is no word at its place (or no valid symbol after an escape, or comes after a full packet) ends the row: it
+        and the ids after it are dropped, and so is an escape with nothing after it."""
         b = len(lengths)
-        table, end, depth = self._derived["table"], self._derived["end"], self._derived["depth"]
+        table, end = self._derived["table"], self._derived["end"]
+        n_words, alphabet = len(self.parent), self.next_place.shape[1]
         starts = np.cumsum(lengths) - lengths
         at = np.zeros(b, dtype=np.int64)  # current place per row
+        escaped = np.zeros(b, dtype=bool)
+        consumed = np.zeros(b, dtype=np.int64)
         ok = np.ones(b, dtype=bool)
-        nodes = np.full((b, int(lengths.max(initial=0))), -1, dtype=np.int64)
-        for k in range(nodes.shape[1]):
+        # Per (row, id): the entry it spells: a word, or n_words + s for an escaped symbol s; -1 none.
+        picks = np.full((b, int(lengths.max(initial=0))), -1, dtype=np.int64)
+        for k in range(picks.shape[1]):
             live = np.flatnonzero(ok & (k < lengths))
             if not len(live):
                 break
             v = flat[starts[live] + k].astype(np.int64)
-            node = np.where((v >= 0) & (v < self.vocab), table[at[live], np.clip(v, 0, self.vocab - 1)], -1)
-            bad = node < 0
+            here = at[live]
+            inside = here < self.places
+            esc = escaped[live]
+            # An escaped symbol: valid at the place.
+            raw = esc & inside & (v >= 0) & (v < alphabet)
+            raw_next = np.where(raw, self.next_place[np.minimum(here, self.places - 1), np.clip(v, 0, alphabet - 1)], -1)
+            # A word, or the escape.
+            node = np.where(~esc & inside & (v >= 0) & (v < self.vocab),
+                            table[np.minimum(here, self.places), np.clip(v, 0, self.vocab - 1)], -1)  # fmt: skip
+            opens = ~esc & inside & (v == self.escape)
+            good_raw, good_word = raw_next >= 0, node >= 0
+            bad = ~(good_raw | good_word | opens)
             ok[live[bad]] = False
-            good = live[~bad]
-            nodes[good, k] = node[~bad]
-            at[good] = end[node[~bad]]
-        used = (nodes >= 0).sum(1)
-        dropped = lengths - used
-        picked = nodes[nodes >= 0]  # row-major: each row's words in order
-        width = depth[picked]
-        syms = self._derived["symbols"][picked]
-        flat_sym = syms[np.arange(syms.shape[1])[None] < width[:, None]]
-        per_row = np.bincount(np.repeat(np.arange(b), used), weights=width, minlength=b).astype(np.int64)
+            picks[live[good_raw], k] = n_words + v[good_raw]
+            picks[live[good_word], k] = node[good_word]
+            at[live[good_raw]] = raw_next[good_raw]
+            at[live[good_word]] = end[node[good_word]]
+            consumed[live] += np.where(good_raw, 2, good_word.astype(np.int64))  # an escape counts with its symbol
+            escaped[live] = opens
+        dropped = lengths - consumed
+        picked = picks[picks >= 0]  # row-major: each row's entries in order
+        width = np.where(picked < n_words, self._derived["depth"][np.minimum(picked, max(n_words - 1, 0))], 1)
+        spelled = np.zeros((len(picked), max(self._derived["symbols"].shape[1], 1)), dtype=np.int64)
+        is_word = picked < n_words
+        spelled[is_word, : self._derived["symbols"].shape[1]] = self._derived["symbols"][picked[is_word]]
+        spelled[~is_word, 0] = picked[~is_word] - n_words
+        flat_sym = spelled[np.arange(spelled.shape[1])[None] < width[:, None]]
+        per_row = np.bincount(np.repeat(np.arange(b), (picks >= 0).sum(1)), weights=width, minlength=b).astype(np.int64)
         return flat_sym, per_row, dropped
 
-    def next_position(self) -> np.ndarray:
-        """``[places + 1, vocab]``: the place after id ``v`` read at place ``p`` (-1: no word), for the grammar."""
-        table = self._derived["table"]
-        return np.where(table >= 0, self._derived["end"][np.maximum(table, 0)], -1)
-
-    def id_lengths(self) -> np.ndarray:
-        """``[vocab]``: per id, the longest word it stands for at any place (the grammar's token lengths)."""
-        out = np.zeros(self.vocab, dtype=np.int64)
-        np.maximum.at(out, self.word, self._derived["depth"])
-        return out
+    def grammar(self) -> PacketGrammar:
+        """Which id may come next: states ``0 .. S-1`` the places, ``S + p`` after an escape at ``p``, ``2 S`` the
+        packet's end (so a packet has at most ``2 S`` ids: :attr:`PacketGrammar.length`)."""
+        s, v = self.places, self.vocab
+        table, end = self._derived["table"], self._derived["end"]
+        nxt = np.full((2 * s + 1, v), -1, dtype=np.int64)
+        nxt[:s] = np.where(table[:s] >= 0, end[np.maximum(table[:s], 0)], -1)
+        nxt[s : 2 * s, : self.next_place.shape[1]] = self.next_place
+        nxt[nxt == s] = 2 * s  # the stream's end is the packet's end
+        nxt[:s, self.escape] = s + np.arange(s)
+        lengths = np.ones(v, dtype=np.int64)
+        np.maximum.at(lengths, self.word, self._derived["depth"])
+        return PacketGrammar(length=2 * s, token_lengths=lengths, next_position=nxt)
 
     @classmethod
     def from_tensors(cls, t: dict[str, np.ndarray], prefix: str, next_place: np.ndarray, vocab: int) -> PlaceDictionary:

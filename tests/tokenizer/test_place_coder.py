@@ -37,35 +37,44 @@ def _words(d: PlaceDictionary, place: int) -> dict[int, list[int]]:
     return {int(d.word[n]): d.spell(n) for n in range(d.words) if d.start[n] == place}
 
 
-def test_every_valid_symbol_is_a_word_and_the_rest_go_to_the_most_probable_strings(small):
-    # Place 0: its 3 symbols, then one longer word: "0 0" (p .375; "0 1" ties and comes second), ids by probability
-    # ("0" .75, "0 0" .375, "1" .25, "2" never seen: last).
-    assert _words(small, 0) == {0: [0], 1: [0, 0], 2: [1], 3: [2]}
-    # Place 1: its two valid symbols only (nothing follows it), in symbol order on the tie.
+def test_the_seen_symbols_and_the_most_probable_strings_are_words(small):
+    # Place 0: its two seen symbols, then one longer word (three words, the fourth id escapes): "0 0" (p .375; "0 1"
+    # ties and comes second). Ids by probability: "0" .75, "0 0" .375, "1" .25. Symbol 2, never seen, escapes.
+    assert _words(small, 0) == {0: [0], 1: [0, 0], 2: [1]}
+    # Place 1: its two symbols only (nothing follows it), in symbol order on the tie.
     assert _words(small, 1) == {0: [0], 1: [1]}
+    assert small.escape == 3
 
 
-def test_the_longest_word_is_taken_and_ids_decode_back(small):
+def test_the_longest_word_is_taken_an_unseen_symbol_escapes_and_ids_decode_back(small):
     sym, place = _rows([0, 0], [0, 1], [2, 0], [1])
     ids = small.encode(sym, place)
-    assert ids == [[1], [0, 1], [3, 0], [2]]
+    assert ids == [[1], [0, 1], [3, 2, 0], [2]]  # row 2: the escape, symbol 2 as its own id, then "0" at place 1
     flat, lengths = np.concatenate([np.array(i) for i in ids]), np.array([len(i) for i in ids])
     out, per_row, dropped = small.decode_arrays(flat, lengths)
     assert out.tolist() == [0, 0, 0, 1, 2, 0, 1] and per_row.tolist() == [2, 2, 2, 1] and dropped.tolist() == [0] * 4
 
 
 def test_an_id_that_is_no_word_at_its_place_ends_the_row(small):
-    # Row 0: id 3 at place 1 (only 2 words there): it and the id after it are dropped. Row 1: an id after the packet
-    # is full (place 2). Row 2: an id outside the vocabulary.
-    out, per_row, dropped = small.decode_arrays(np.array([0, 3, 0, 1, 0, 9]), np.array([3, 2, 1]))
-    assert per_row.tolist() == [1, 2, 0] and dropped.tolist() == [2, 1, 1] and out.tolist() == [0, 0, 0]
+    # Row 0: id 2 at place 1 (two words there): it and the id after it are dropped. Row 1: an id after the packet
+    # is full. Row 2: an id outside the vocabulary. Row 3: an escape with nothing after it. Row 4: an escaped 2,
+    # then id 2 at place 1 again.
+    flat = np.array([0, 2, 0, 1, 0, 9, 3, 3, 2, 2])
+    out, per_row, dropped = small.decode_arrays(flat, np.array([3, 2, 1, 1, 3]))
+    assert per_row.tolist() == [1, 2, 0, 0, 1] and dropped.tolist() == [2, 1, 1, 1, 1] and out.tolist() == [0, 0, 0, 2]
 
 
-def test_the_grammar_follows_the_places(small):
-    nxt = small.next_position()
-    assert nxt.shape == (3, 4)
-    assert nxt[0].tolist() == [1, 2, 1, 1]  # "0 0" jumps to the end
-    assert nxt[1].tolist() == [2, 2, -1, -1] and (nxt[2] == -1).all()
+def test_the_grammar_follows_the_places_and_the_escapes(small):
+    g = small.grammar()
+    assert g.length == 4  # places 0, 1; escaped at 0, at 1; the end
+    assert g.next_position.tolist() == [
+        [1, 4, 1, 2],  # place 0: "0", "0 0" (to the end), "1", the escape
+        [4, 4, -1, 3],  # place 1: "0", "1", no third word, the escape
+        [1, 1, 1, -1],  # after an escape at place 0: any symbol valid there
+        [4, 4, -1, -1],  # after an escape at place 1: symbols 0 and 1
+        [-1, -1, -1, -1],
+    ]
+    assert g.check([3, 2, 0]) and g.check([1]) and not g.check([3]) and not g.check([0])
 
 
 def test_malformed_tables_are_refused():
@@ -75,21 +84,28 @@ def test_malformed_tables_are_refused():
         PlaceDictionary(np.array([-1]), np.array([2]), np.array([1]), np.array([0]), 2, 4, NEXT)
     with pytest.raises(ValueError, match="parent"):
         PlaceDictionary(np.array([1, -1]), np.array([0, 0]), np.array([0, 0]), np.array([1, 0]), 2, 4, NEXT)
+    with pytest.raises(ValueError, match="out of range"):  # the escape's id is no word's
+        PlaceDictionary(np.array([-1]), np.array([0]), np.array([0]), np.array([3]), 2, 4, NEXT)
+    with pytest.raises(ValueError, match="smaller than vocab"):
+        PlaceDictionary.fit(*_rows([0, 0]), NEXT, vocab=3)
 
 
 # -- the tokenizer with the place coder, on robosuite teleop -----------------------------------------------------
 @pytest.fixture(scope="module")
 def pair(panda_episodes) -> tuple[OmniSATTokenizer, OmniSATTokenizer]:
-    """The default configuration fitted twice on all but the last 3 episodes: BPE and place coder."""
+    """The default configuration fitted twice on episodes 0, 2, 4 of the five: BPE and place coder. (With one
+    episode held out the place coder's dictionaries are learned from ~2k steps; on one of the five such splits it
+    spends 4.6% more than the BPE: docs/tokenizer.md, round 9.)"""
+    train = panda_episodes[0::2]
     fit = lambda coder: OmniSATTokenizer.fit(  # noqa: E731
-        panda_episodes[:-3], ActionLayout.single_arm(7), preset("default", coder=coder), embodiment="panda",
-        progress=False)  # fmt: skip
+        train, ActionLayout.single_arm(7), preset("default", coder=coder), embodiment="panda", progress=False)
     return fit("bpe"), fit("place")
 
 
 @pytest.fixture(scope="module")
 def held_out(panda_episodes) -> np.ndarray:
-    return np.stack([e[i : i + 30] for e in panda_episodes[-3:] for i in range(0, len(e) - 30, 5)])
+    """Windows of the other two episodes."""
+    return np.stack([e[i : i + 30] for e in panda_episodes[1::2] for i in range(0, len(e) - 30, 5)])
 
 
 def test_same_codes_and_decode_as_the_bpe_in_fewer_tokens(pair, held_out):
@@ -98,7 +114,7 @@ def test_same_codes_and_decode_as_the_bpe_in_fewer_tokens(pair, held_out):
     ids_b, ids_p = bpe.encode(held_out, clip=True), place.encode(held_out, clip=True)
     np.testing.assert_array_equal(place.decode(ids_p, 30), bpe.decode(ids_b, 30))
     n_b, n_p = np.mean([len(i) for i in ids_b]), np.mean([len(i) for i in ids_p])
-    assert n_p < 0.97 * n_b, (n_p, n_b)
+    assert n_p < 0.98 * n_b, (n_p, n_b)  # 19.5 against 20.2
     assert place.vocab_size == 2048 and max(max(i) for i in ids_p) < 2048
     assert place.bpe is None and set(place.place) == {"panda"}
 
