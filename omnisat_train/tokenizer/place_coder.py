@@ -21,11 +21,16 @@ word's parent word (-1: a single symbol), last symbol, start place and id.
 from __future__ import annotations
 
 import heapq
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .grammar import PacketGrammar
+
+#: Pseudo-counts of a place's own categorical in each (place, previous symbol) categorical of the fit's model: a
+#: context seen a few times keeps close to the place's distribution, one seen thousands of times speaks for itself.
+CONTEXT_PRIOR = 1.0
 
 
 @dataclass
@@ -89,7 +94,11 @@ class PlaceDictionary:
     @classmethod
     def fit(cls, sym: np.ndarray, place: np.ndarray, next_place: np.ndarray, vocab: int) -> PlaceDictionary:
         """Tunstall's words from training rows ``sym`` / ``place`` ``[B, S]`` (-1 after a row's end, as
-        :meth:`~omnisat_train.tokenizer.stream.CodeStream.symbols_and_places` gives them)."""
+        :meth:`~omnisat_train.tokenizer.stream.CodeStream.symbols_and_places` gives them), under a first-order
+        model: a word's first symbol by its place's categorical, each next one by the categorical of (its place,
+        the symbol before it), shrunk towards the place's own (:data:`CONTEXT_PRIOR` pseudo-counts). A memoryless
+        model misses what BPE's merges see: a gripper code repeated over a chunk (Meta-World: 7.7 tokens per chunk
+        against BPE's 6.3 memoryless, docs/tokenizer.md round 9)."""
         places, alphabet = next_place.shape
         valid = next_place >= 0
         if alphabet >= vocab:
@@ -100,10 +109,36 @@ class PlaceDictionary:
         np.add.at(counts, (place[ok], sym[ok]), 1.0)
         if (counts[~valid] > 0).any():
             raise ValueError("place coder: a training symbol is not valid at its place")
-        with np.errstate(divide="ignore", invalid="ignore"):
-            logp = np.log(counts / counts.sum(1, keepdims=True))  # -inf: never seen there
-        ranked = [np.flatnonzero(counts[q] > 0)[np.argsort(-counts[q][counts[q] > 0], kind="stable")]
-                  for q in range(places)]  # fmt: skip
+        p1 = counts / np.maximum(counts.sum(1, keepdims=True), 1)
+        with np.errstate(divide="ignore"):
+            logp1 = np.log(p1)  # -inf: never seen there
+        ranked1 = [np.flatnonzero(counts[q] > 0)[np.argsort(-counts[q][counts[q] > 0], kind="stable")]
+                   for q in range(places)]  # fmt: skip
+        # Pair counts: (place of a symbol, the symbol before it in its row, the symbol).
+        pair = ok[:, 1:] & ok[:, :-1]
+        key = (place[:, 1:][pair].astype(np.int64) * alphabet + sym[:, :-1][pair]) * alphabet + sym[:, 1:][pair]
+        keys, n = np.unique(key, return_counts=True)
+        ctx_of = keys // alphabet
+        ctx, first_at = np.unique(ctx_of, return_index=True)
+        bounds = dict(zip(ctx.tolist(), zip(first_at.tolist(), [*first_at[1:].tolist(), len(keys)], strict=True),
+                          strict=True))  # fmt: skip
+        cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+        def following(q: int, prev: int) -> tuple[np.ndarray, np.ndarray]:
+            """The symbols seen at ``q`` by descending probability after ``prev``, and their log probabilities."""
+            if (q, prev) not in cache:
+                cands = ranked1[q]
+                lo_hi = bounds.get(q * alphabet + prev)
+                if lo_hi is None:
+                    cache[(q, prev)] = (cands, logp1[q, cands])
+                else:
+                    c = np.zeros(alphabet)
+                    c[keys[lo_hi[0] : lo_hi[1]] % alphabet] = n[lo_hi[0] : lo_hi[1]]
+                    p = (c[cands] + CONTEXT_PRIOR * p1[q, cands]) / (c[cands].sum() + CONTEXT_PRIOR)
+                    o = np.argsort(-p, kind="stable")
+                    cache[(q, prev)] = (cands[o], np.log(p[o]))
+            return cache[(q, prev)]
+
         parent, symbol, start, score, depths = [], [], [], [], []
 
         def add(par: int, s: int, p0: int, lp: float) -> int:
@@ -111,32 +146,32 @@ class PlaceDictionary:
             depths.append(1 if par < 0 else depths[par] + 1)
             return len(parent) - 1
 
+        tick = itertools.count()  # heap tiebreak: first pushed, first popped
+
+        def push_first_child(heap: list, node: int, lp: float, s: int, q: int) -> None:
+            nq = int(next_place[q, s])
+            if nq < places and len(ranked1[nq]):
+                _, lps = following(nq, s)
+                heapq.heappush(heap, (-(lp + lps[0]), next(tick), node, lp, nq, s, 0))
+
         for p0 in range(places):
-            singles = ranked[p0]  # every symbol seen at p0 (most frequent first); the rest escape
-            heap: list[tuple[float, int, int, float, int, int]] = []
-            tick = 0
+            # heap items: (-log p, tiebreak, parent word, its log p, place, the symbol before, rank after it)
+            heap: list[tuple[float, int, int, float, int, int, int]] = []
+            singles = ranked1[p0]  # every symbol seen at p0 (most frequent first); the rest escape
             for s in singles[: vocab - 1].tolist():
-                node = add(-1, s, p0, float(logp[p0, s]))
-                q = int(next_place[p0, s])
-                if q < places and len(ranked[q]):
-                    # heap items: (-log p, tiebreak, parent word, its log p, place, rank among its symbols)
-                    heapq.heappush(heap, (-(logp[p0, s] + logp[q, ranked[q][0]]), tick, node, float(logp[p0, s]), q, 0))
-                    tick += 1
+                push_first_child(heap, add(-1, s, p0, float(logp1[p0, s])), float(logp1[p0, s]), s, p0)
             # Longer words, most probable first; a node's children come one at a time (the next sibling is pushed
             # when one is popped), so each word costs two heap pushes, not one per symbol.
             for _ in range(vocab - 1 - min(len(singles), vocab - 1)):
                 if not heap:
                     break
-                neg, _, par, plp, q, r = heapq.heappop(heap)
-                s = int(ranked[q][r])
+                neg, _, par, plp, q, prev, r = heapq.heappop(heap)
+                syms, lps = following(q, prev)
+                s = int(syms[r])
                 node = add(par, s, p0, -neg)
-                if r + 1 < len(ranked[q]):
-                    heapq.heappush(heap, (-(plp + logp[q, ranked[q][r + 1]]), tick, par, plp, q, r + 1))
-                    tick += 1
-                nq = int(next_place[q, s])
-                if nq < places and len(ranked[nq]):
-                    heapq.heappush(heap, (neg - logp[nq, ranked[nq][0]], tick, node, -neg, nq, 0))
-                    tick += 1
+                if r + 1 < len(syms):
+                    heapq.heappush(heap, (-(plp + lps[r + 1]), next(tick), par, plp, q, prev, r + 1))
+                push_first_child(heap, node, -neg, s, q)
         parent_a, symbol_a, start_a = (np.asarray(x, dtype=np.int64) for x in (parent, symbol, start))
         score_a = np.asarray(score)
         # Ids by rank at each place: the most probable first (a word is never more probable than its prefix, and
