@@ -55,6 +55,8 @@ def add_parser(sub: Any) -> None:
     f.add_argument("--reader-option", action="append", default=[], metavar="KEY=VALUE",
                    help="extra episode-reader option (as for pretokenize), e.g. dims=[0,1,2,3,4,5,6]")
     f.add_argument("--preset", default="default", choices=sorted(PRESETS), help="OmniSAT config preset")
+    f.add_argument("--coder", choices=("bpe", "place"),
+                   help="OmniSAT ids: bpe (the preset's) or place (ids by stream place; docs/tokenizer.md round 9)")
     f.add_argument("--steps", type=int, help="OmniSAT training steps")
     f.add_argument("--chunk-len", type=int, help="action steps per chunk (default: OmniSAT's preset / 30)")
     f.add_argument("--batch-size", type=int)
@@ -119,7 +121,8 @@ def fit_dataset(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
         raise CLIError(f"{path}: no usable episode ({len(skipped)} skipped)")
     data = [EmbodimentData(spec.name, [ep.actions.astype(np.float32) for ep in episodes], spec.layout)]
     if args.kind == "omnisat":
-        given = (("steps", args.steps), ("chunk_len", args.chunk_len), ("batch_size", args.batch_size))
+        given = (("steps", args.steps), ("chunk_len", args.chunk_len), ("batch_size", args.batch_size),
+                 ("coder", getattr(args, "coder", None)))
         cfg = preset(args.preset, **{k: v for k, v in given if v is not None})
         tok = fit_action_tokenizer("omnisat", data, cfg, progress=True)
     else:

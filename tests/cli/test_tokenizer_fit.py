@@ -103,3 +103,16 @@ def test_fit_detects_rlds_and_robomimic(tmp_path, path, fmt, extra, episodes):
 def test_rlds_without_a_rate_asks_for_fps(tmp_path, capsys):
     assert main(["tokenizer", "fit", str(RLDS), "--out", str(tmp_path / "o")]) == 2
     assert "records no control rate; pass --fps" in capsys.readouterr().err
+
+
+def test_fit_with_the_place_coder_and_inspect_it(tmp_path, capsys):
+    out = tmp_path / "tok"
+    assert main(["tokenizer", "fit", str(BRIDGE), "--embodiment", "robot", *TINY, "--coder", "place",
+                 "--out", str(out)]) == 0  # fmt: skip
+    assert (out / "place_coder.safetensors").is_file() and not (out / "bpe.json").exists()
+    tok = load_action_tokenizer(out)
+    assert tok.config.coder == "place" and set(tok.place) == {"robot"}
+    capsys.readouterr()
+    assert main(["tokenizer", "inspect", "--tokenizer", str(out)]) == 0
+    shown = capsys.readouterr().out
+    assert '"coder": "place"' in shown and f'"vocab_size": {tok.vocab_size}' in shown
