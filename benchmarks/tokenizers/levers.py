@@ -333,6 +333,24 @@ def matched_rows(name: str, per_step: dict[float, dict[str, dict[str, float]]]) 
     return rows
 
 
+def sweep(name: str, data: dict, steps: tuple[float, ...],
+          measure: Callable[[dict, float], dict[str, dict[str, float]]]) -> tuple[dict[str, Any], list[dict[str, Any]]]:  # fmt: skip
+    """``measure(data, step)`` at each step (each printed as it comes): the points by step, and the default family's
+    tokens over each lever's at matched error (:func:`matched_rows`)."""
+    per_step = {}
+    for step in steps:
+        per_step[step] = measure(data, step)
+        print(json.dumps({"dataset": name, "step": step, **per_step[step]}), flush=True)
+    return {f"{s:g}": v for s, v in per_step.items()}, matched_rows(name, per_step)
+
+
+def write_study(out: str | Path, name: str, result: dict[str, Any], table: str) -> dict[str, Any]:
+    """Write ``name.{json,md}`` to ``out``, print the table, return the result."""
+    write_results(Path(out), name, result, table)
+    print(table)
+    return result
+
+
 def _table(result: dict[str, Any]) -> str:
     f = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
     out = ["Default family's tokens over the lever's at matched test MAE (above 1: the lever wins):", "",
@@ -375,22 +393,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             data = load_or_skip(ds, root)
             if data is None:
                 continue
-            per_step = {}
-            for step in steps:
-                per_step[step] = {**quantizer_levers(data, step), **refit_levers(data, step)}
-                print(json.dumps({"dataset": ds, "step": step, **per_step[step]}), flush=True)
-            points[ds] = {f"{s:g}": v for s, v in per_step.items()}
-            matched += matched_rows(ds, per_step)
+            points[ds], rows = sweep(ds, data, steps, lambda d, st: {**quantizer_levers(d, st), **refit_levers(d, st)})
+            matched += rows
             coders[ds] = coder_levers(data)
             print(json.dumps({"dataset": ds, "coders": coders[ds]}), flush=True)
     name = "tokenizer_levers" + ("_quick" if a.quick else "")
     result = {**info.metadata(), "seconds": round(time.perf_counter() - t0, 1), "quick": a.quick,
               "tail_rounding": TAIL_ROUNDING, "classes": CLASSES, "points": points, "matched": matched,
               "coders": coders}  # fmt: skip
-    table = _table(result)
-    write_results(Path(a.out), name, result, table)
-    print(table)
-    return result
+    return write_study(a.out, name, result, _table(result))
 
 
 if __name__ == "__main__":

@@ -18,14 +18,12 @@ Writes ``tokenizer_positional.{json,md}`` to ``--out``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from benchmarks.common import RunInfo, write_results
+from benchmarks.common import RunInfo
 from benchmarks.tokenizers.entropy_bound import MATCHED_MAE, cross_entropy_bits
 from benchmarks.tokenizers.levers import (
     DEFAULT_STEP,
@@ -34,7 +32,8 @@ from benchmarks.tokenizers.levers import (
     _fit,
     coder_windows,
     family_config,
-    matched_rows,
+    sweep,
+    write_study,
 )
 
 PLACE = "place coder"
@@ -125,20 +124,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             data = load_or_skip(ds, a.root)
             if data is None:
                 continue
-            per_step = {}
-            for step in steps:
-                per_step[step] = coder_points(data, step, timing=step == DEFAULT_STEP)
-                print(json.dumps({"dataset": ds, "step": step, **per_step[step]}), flush=True)
-            points[ds] = {f"{s:g}": v for s, v in per_step.items()}
-            matched += matched_rows(ds, per_step)
+            points[ds], rows = sweep(ds, data, steps, lambda d, st: coder_points(d, st, timing=st == DEFAULT_STEP))
+            matched += rows
     name = "tokenizer_positional" + ("_quick" if a.quick else "")
     result = {**info.metadata(), "seconds": round(time.perf_counter() - t0, 1), "quick": a.quick,
-              "default_step": DEFAULT_STEP,
-              "points": points, "matched": matched}  # fmt: skip
-    table = _table(result)
-    write_results(Path(a.out), name, result, table)
-    print(table)
-    return result
+              "default_step": DEFAULT_STEP, "points": points, "matched": matched}  # fmt: skip
+    return write_study(a.out, name, result, _table(result))
 
 
 if __name__ == "__main__":

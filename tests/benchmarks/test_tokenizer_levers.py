@@ -88,18 +88,8 @@ def test_decode_codes_without_offsets_is_the_tokenizers_decode(panda, plain):
                                atol=1e-5)  # fmt: skip
 
 
-def test_quick_run_writes_its_tables_with_consistent_points(tmp_path):
-    import json
-    import subprocess
-    import sys
-
-    repo = Path(__file__).resolve().parents[2]
-    cmd = [sys.executable, "-m", "benchmarks.tokenizers.levers", "--quick", "--root", str(repo / "tests" / "data"),
-           "--out", str(tmp_path)]  # fmt: skip
-    proc = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert {p.name for p in tmp_path.iterdir()} == {"tokenizer_levers_quick.json", "tokenizer_levers_quick.md"}
-    result = json.loads((tmp_path / "tokenizer_levers_quick.json").read_text())
+def test_quick_run_writes_its_tables_with_consistent_points(quick_study):
+    result = quick_study("benchmarks.tokenizers.levers", "tokenizer_levers_quick")
     for step, p in result["points"]["robosuite"].items():
         base = p["default family"]
         # The centroid decode changes no id; the tail rule only drops codes (never more tokens).
