@@ -100,15 +100,16 @@ def measure(
     return rec
 
 
-def rates(data: dict, tok: Any, *, omnisat: bool = False, repeats: int = 3) -> dict[str, float]:
+def rates(data: dict, tok: Any, *, omnisat: bool = False, repeats: int = 3, clip: bool = False) -> dict[str, float]:
     """Encode / decode chunks per second at batch 4096 distinct chunks, encode including BPE; best of ``repeats``
-    (the machine is shared), with the median beside it."""
+    (the machine is shared), with the median beside it. ``clip``: an OmniSAT encode clips out-of-range windows
+    (the baselines always do)."""
     batch, T = throughput_batch(data), data["T"]
     emb = data["name"] if omnisat else None
     enc_s, dec_s = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        bids = tok.encode(batch, embodiment=emb) if omnisat else tok.encode(batch, clip=True)
+        bids = tok.encode(batch, embodiment=emb, clip=clip) if omnisat else tok.encode(batch, clip=True)
         t1 = time.perf_counter()
         tok.decode(bids, T, embodiment=emb)
         enc_s.append(t1 - t0)

@@ -48,18 +48,9 @@ def _ids_point(data: dict, tok: Any) -> dict[str, float]:
             "mae_norm": _errors(data, data["test_chunks"], decoded)["mae_norm"]}  # fmt: skip
 
 
-def _best_of_3(f: Any) -> float:
-    best = float("inf")
-    for _ in range(3):
-        t = time.perf_counter()
-        f()
-        best = min(best, time.perf_counter() - t)
-    return best
-
-
 def coder_points(data: dict, step: float, timing: bool = False) -> dict[str, dict[str, float]]:
     """At ``step``: the default family (its BPE), the same fit with the place coder, and the ideal coders."""
-    from benchmarks.tokenizers.data import throughput_batch
+    from benchmarks.tokenizers.measure import rates
 
     emb = data["name"]
     cfg = family_config(step)
@@ -75,12 +66,9 @@ def coder_points(data: dict, step: float, timing: bool = False) -> dict[str, dic
     same_error = {"mae_norm": out["default family"]["mae_norm"]}
     for label, context in (("ideal: memoryless per place", False), ("ideal: per place, previous code", True)):
         out[label] = {"tokens": cross_entropy_bits(train, test, context=context) / np.log2(2048), **same_error}
-    if timing:
-        batch = throughput_batch(data)
+    if timing:  # the benchmark's own throughput measurement (best of 3, the throughput batch)
         for label, tok in (("default family", bpe_tok), (PLACE, place_tok)):
-            ids = tok.encode(batch, emb, clip=True)
-            out[label]["encode_chunks_per_s"] = len(batch) / _best_of_3(lambda t=tok: t.encode(batch, emb, clip=True))
-            out[label]["decode_chunks_per_s"] = len(batch) / _best_of_3(lambda t=tok, i=ids: t.decode(i, data["T"], emb))
+            out[label].update(rates(data, tok, omnisat=True, clip=True))
     return out
 
 

@@ -134,7 +134,7 @@ class OmniSATFilesMixin:
         if missing:
             raise FileNotFoundError(f"{path}: not an OmniSAT tokenizer directory (missing {missing})")
         cfg_file, stats_file = path / "tokenizer_config.json", path / "norm_stats.json"
-        codebooks_file, bpe_file = path / "codebooks.safetensors", path / "bpe.json"
+        codebooks_file = path / "codebooks.safetensors"
         cfg = read_json(cfg_file)
         if cfg.get("tokenizer_class") != "OmniSATTokenizer" or cfg.get("format_version") != FORMAT_VERSION:
             raise ValueError(
@@ -162,21 +162,19 @@ class OmniSATFilesMixin:
         tensors = read_safetensors(codebooks_file, "pt")
         with malformed(codebooks_file, "codebooks"):
             tok.modules.load_state_dict(tensors, strict=True)
+        coder_file = path / CODER_FILES[config.coder]
+        if not coder_file.is_file():
+            raise FileNotFoundError(f"{path}: not an OmniSAT tokenizer directory (missing {[coder_file.name]})")
         if config.coder == "place":
-            place_file = path / CODER_FILES["place"]
-            if not place_file.is_file():
-                raise FileNotFoundError(f"{path}: not an OmniSAT tokenizer directory (missing {[place_file.name]})")
-            arrays = {k: v.numpy() for k, v in read_safetensors(place_file, "pt").items()}
-            with malformed(place_file, "place coder"):
+            arrays = {k: v.numpy() for k, v in read_safetensors(coder_file, "pt").items()}
+            with malformed(coder_file, "place coder"):
                 tok.place = {n: PlaceDictionary.from_tensors(arrays, n, tok._streams[n].next_place(tok.alphabet_size),
                                                              int(config.bpe_vocab_size)) for n in tok.embodiments}  # fmt: skip
         else:
-            if not bpe_file.is_file():
-                raise FileNotFoundError(f"{path}: not an OmniSAT tokenizer directory (missing {[bpe_file.name]})")
-            bpe_text = read_text(bpe_file)
+            bpe_text = read_text(coder_file)
             # A truncated or overwritten file is named as JSON first, then as a BPE model.
-            read_json(bpe_file, text=bpe_text)
-            with malformed(bpe_file, "BPE model"):
+            read_json(coder_file, text=bpe_text)
+            with malformed(coder_file, "BPE model"):
                 tok.bpe = CodeBPE.from_str(bpe_text, tok.alphabet_size)
         if tok.content_hash != cfg.get("content_hash"):
             raise ValueError(f"{path}: content hash mismatch (files changed or corrupted since save)")

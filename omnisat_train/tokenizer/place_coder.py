@@ -4,8 +4,8 @@ BPE gives every id one meaning everywhere; much of what it then spends goes on n
 symbol sits (a low KLT component is wide, a high one narrow: docs/tokenizer.md, round 9). The place coder knows:
 
 - every stream place ``p`` has its own dictionary of up to ``vocab - 1`` symbol strings starting there: every
-  symbol the training streams had at ``p``, then the most probable longer strings under a memoryless model (one
-  categorical per place, fitted on those streams: Tunstall's rule, found best-first);
+  symbol the training streams had at ``p``, then the most probable longer strings under a first-order model
+  fitted on those streams (a symbol by its place and the symbol before it: Tunstall's rule, found best-first);
 - an id is a word's rank at its place (0: the most probable), so one id means a different string at each place;
 - the last id is the escape: a symbol valid at ``p`` that training never had there is written as the escape and
   the symbol itself (two ids), so every stream is codable without spending ids on symbols that almost never come;
@@ -98,7 +98,7 @@ class PlaceDictionary:
         model: a word's first symbol by its place's categorical, each next one by the categorical of (its place,
         the symbol before it), shrunk towards the place's own (:data:`CONTEXT_PRIOR` pseudo-counts). A memoryless
         model misses what BPE's merges see: a gripper code repeated over a chunk (Meta-World: 7.7 tokens per chunk
-        against BPE's 6.3 memoryless, docs/tokenizer.md round 9)."""
+        with a memoryless model against BPE's 6.3, docs/tokenizer.md round 9)."""
         places, alphabet = next_place.shape
         valid = next_place >= 0
         if alphabet >= vocab:
