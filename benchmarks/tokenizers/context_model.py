@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     from benchmarks.tokenizers.data import load_or_skip, study_parser
 
-    p = study_parser("context_model", __doc__, "robosuite,puma", "robosuite only, one step, 30 batches")
+    p = study_parser("context_model", __doc__, "robosuite,puma", "robosuite only, one step, 10 batches")
     a = p.parse_args(argv)
     info, t0 = RunInfo.start(), time.perf_counter()
     names = ["robosuite"] if a.quick else a.datasets.split(",")
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 continue
             points[ds] = []
             for step in (0.1,) if a.quick else STEPS:
-                points[ds].append(context_point(data, step, EPOCHS, 30 if a.quick else None))
+                points[ds].append(context_point(data, step, EPOCHS, 10 if a.quick else None))
                 print(points[ds][-1], flush=True)
     name = "tokenizer_context_model" + ("_quick" if a.quick else "")
     result = {**info.metadata(), "seconds": round(time.perf_counter() - t0, 1), "quick": a.quick,
