@@ -9,7 +9,8 @@ DoF's motion telling of another's). A coder whose ids depended on the model's co
 meaning a policy learns, cannot. It is what a policy's own decoder models when it predicts the ids one by one.
 
     python -m benchmarks.tokenizers.context_model           # robosuite, PUMA at steps 0.02 and 0.06 (~20 min)
-    python -m benchmarks.tokenizers.context_model --quick   # robosuite, one step, a few dozen batches
+    python -m benchmarks.tokenizers.context_model --quick   # robosuite, one step, ten batches
+    python -m benchmarks.tokenizers.context_model --datasets adroit_door --max-windows 2000 --out DIR
 
 Writes ``tokenizer_context_model.{json,md}`` to ``--out``.
 """
@@ -27,7 +28,7 @@ from torch import nn
 
 from benchmarks.common import RunInfo
 from benchmarks.tokenizers.entropy_bound import cross_entropy_bits
-from benchmarks.tokenizers.levers import _fit, coder_windows, family_config, write_study
+from benchmarks.tokenizers.levers import _fit, coder_windows, family_config, finish_study
 
 STEPS = (0.02, 0.06)
 EPOCHS = 4
@@ -86,13 +87,15 @@ def fit_stream_model(train: np.ndarray, alphabet: int, epochs: int, max_batches:
     return model
 
 
-def context_point(data: dict, step: float, epochs: int, max_batches: int | None = None) -> dict[str, Any]:
-    """At ``step``: the default family's held-out code length under the per-place models and the transformer."""
+def context_point(data: dict, step: float, epochs: int, max_batches: int | None = None,
+                  max_windows: int | None = None) -> dict[str, Any]:  # fmt: skip
+    """At ``step``: the default family's held-out code length under the per-place models and the transformer, all
+    fitted on the same training windows (the first ``max_windows`` of :func:`coder_windows`'s random pick)."""
     from benchmarks.tokenizers.positional import _ids_point
 
     emb = data["name"]
     tok = _fit(data, family_config(step))
-    train = tok.encode_codes(coder_windows(data), emb, clip=True)
+    train = tok.encode_codes(coder_windows(data)[:max_windows], emb, clip=True)
     test = tok.encode_codes(data["test_chunks"], emb, clip=True)
     # The alphabet spans both splits, as the per-place models' smoothing does: a code training never had costs what
     # the model leaves it.
@@ -122,28 +125,21 @@ def _table(result: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    from threadpoolctl import threadpool_limits
-
-    from benchmarks.tokenizers.data import load_or_skip, study_parser
+    from benchmarks.tokenizers.data import study_parser, study_splits
 
     p = study_parser("context_model", __doc__, "robosuite,puma", "robosuite only, one step, 10 batches")
+    p.add_argument("--max-windows", type=int, default=None, help="fit every model on at most this many training "
+                   "windows (long streams: attention's cost grows with their square)")  # fmt: skip
     a = p.parse_args(argv)
     info, t0 = RunInfo.start(), time.perf_counter()
-    names = ["robosuite"] if a.quick else a.datasets.split(",")
     points: dict[str, list[dict[str, Any]]] = {}
-    with threadpool_limits(1, "blas"):
-        for ds in names:
-            data = load_or_skip(ds, a.root)
-            if data is None:
-                continue
-            points[ds] = []
-            for step in (0.1,) if a.quick else STEPS:
-                points[ds].append(context_point(data, step, EPOCHS, 10 if a.quick else None))
-                print(points[ds][-1], flush=True)
-    name = "tokenizer_context_model" + ("_quick" if a.quick else "")
-    result = {**info.metadata(), "seconds": round(time.perf_counter() - t0, 1), "quick": a.quick,
-              "epochs": EPOCHS, "batch": BATCH, "points": points}  # fmt: skip
-    return write_study(a.out, name, result, _table(result))
+    for ds, data in study_splits(a):
+        points[ds] = []
+        for step in (0.1,) if a.quick else STEPS:
+            points[ds].append(context_point(data, step, EPOCHS, 10 if a.quick else None, a.max_windows))
+            print(points[ds][-1], flush=True)
+    fields = {"epochs": EPOCHS, "batch": BATCH, "points": points}
+    return finish_study(a, "tokenizer_context_model", info, t0, fields, _table)
 
 
 if __name__ == "__main__":

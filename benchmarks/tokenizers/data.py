@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,19 @@ def study_parser(module: str, doc: str, datasets: str, quick: str) -> argparse.A
                    "else tests/data)")  # fmt: skip
     p.add_argument("--out", default=str(RESULTS))
     return p
+
+
+def study_splits(args: argparse.Namespace) -> Iterator[tuple[str, dict[str, Any]]]:
+    """A study's datasets as ``(name, split)``: ``--datasets`` (robosuite alone with ``--quick``) under ``--root``,
+    those whose data is missing skipped (:func:`load_or_skip`), under one BLAS thread while the caller works on each
+    (the studies' numpy hot loops; the limit is lifted when the last one is done)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1, "blas"):
+        for name in ["robosuite"] if args.quick else args.datasets.split(","):
+            data = load_or_skip(name, args.root)
+            if data is not None:
+                yield name, data
 
 
 def source_key(ep: Episode) -> str:

@@ -172,16 +172,12 @@ def _table(records: list[dict[str, Any]], rows: list[dict[str, Any]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    from threadpoolctl import threadpool_limits
-
-    from benchmarks.tokenizers.data import load_or_skip, study_parser
+    from benchmarks.tokenizers.data import study_parser, study_splits
 
     p = study_parser("entropy_bound", __doc__, "robosuite,puma,myodm_wrist", "robosuite only, three points per family")
     p.add_argument("--report-only", action="store_true", help="rewrite the tables from --out's JSON, fit nothing")
     a = p.parse_args(argv)
     info, t0 = RunInfo.start(), time.perf_counter()
-    root = a.root
-    names = ["robosuite"] if a.quick else a.datasets.split(",")
     fast = FAST_SCALES[2:5] if a.quick else FAST_SCALES
     klt = KLT_POINTS[2:5] if a.quick else KLT_POINTS
     name = "tokenizer_entropy_bound" + ("_quick" if a.quick else "")
@@ -191,13 +187,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         meta = json.loads((Path(a.out) / f"{name}.json").read_text())
         records = meta.pop("records")
         meta.pop("matched", None)
-    with threadpool_limits(1, "blas"):
-        for ds in names if not a.report_only else []:
-            data = load_or_skip(ds, root)
-            if data is not None:
-                records += _fast_points(data, fast)
-                for space in KLT_SPACES:
-                    records += _klt_points(data, klt, space)
+    for _, data in study_splits(a) if not a.report_only else ():
+        records += _fast_points(data, fast)
+        for space in KLT_SPACES:
+            records += _klt_points(data, klt, space)
     rows = matched(records)
     if not a.report_only:
         meta = {**info.metadata(), "seconds": round(time.perf_counter() - t0, 1)}

@@ -351,6 +351,14 @@ def write_study(out: str | Path, name: str, result: dict[str, Any], table: str) 
     return result
 
 
+def finish_study(args: Any, name: str, info: RunInfo, t0: float, fields: dict[str, Any],
+                 table: Callable[[dict[str, Any]], str]) -> dict[str, Any]:  # fmt: skip
+    """A study's result (the run's metadata, seconds since ``t0``, ``--quick`` and ``fields``) written as ``name``
+    (``_quick`` appended on a quick run) to ``--out`` with its ``table(result)``: :func:`write_study`."""
+    result = {**info.metadata(), "seconds": round(time.perf_counter() - t0, 1), "quick": args.quick, **fields}
+    return write_study(args.out, name + ("_quick" if args.quick else ""), result, table(result))
+
+
 def _table(result: dict[str, Any]) -> str:
     f = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
     out = ["Default family's tokens over the lever's at matched test MAE (above 1: the lever wins):", "",
@@ -375,33 +383,23 @@ def _table(result: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    from threadpoolctl import threadpool_limits
-
-    from benchmarks.tokenizers.data import load_or_skip, study_parser
+    from benchmarks.tokenizers.data import study_parser, study_splits
 
     p = study_parser("levers", __doc__, "robosuite,puma,adroit_door,myodm_hand", "robosuite only, two steps")
     a = p.parse_args(argv)
     info, t0 = RunInfo.start(), time.perf_counter()
-    root = a.root
-    names = ["robosuite"] if a.quick else a.datasets.split(",")
     steps = QUICK_STEPS if a.quick else STEPS
     points: dict[str, dict[str, Any]] = {}
     coders: dict[str, Any] = {}
     matched: list[dict[str, Any]] = []
-    with threadpool_limits(1, "blas"):
-        for ds in names:
-            data = load_or_skip(ds, root)
-            if data is None:
-                continue
-            points[ds], rows = sweep(ds, data, steps, lambda d, st: {**quantizer_levers(d, st), **refit_levers(d, st)})
-            matched += rows
-            coders[ds] = coder_levers(data)
-            print(json.dumps({"dataset": ds, "coders": coders[ds]}), flush=True)
-    name = "tokenizer_levers" + ("_quick" if a.quick else "")
-    result = {**info.metadata(), "seconds": round(time.perf_counter() - t0, 1), "quick": a.quick,
-              "tail_rounding": TAIL_ROUNDING, "classes": CLASSES, "points": points, "matched": matched,
+    for ds, data in study_splits(a):
+        points[ds], rows = sweep(ds, data, steps, lambda d, st: {**quantizer_levers(d, st), **refit_levers(d, st)})
+        matched += rows
+        coders[ds] = coder_levers(data)
+        print(json.dumps({"dataset": ds, "coders": coders[ds]}), flush=True)
+    fields = {"tail_rounding": TAIL_ROUNDING, "classes": CLASSES, "points": points, "matched": matched,
               "coders": coders}  # fmt: skip
-    return write_study(a.out, name, result, _table(result))
+    return finish_study(a, "tokenizer_levers", info, t0, fields, _table)
 
 
 if __name__ == "__main__":

@@ -32,8 +32,8 @@ from benchmarks.tokenizers.levers import (
     _fit,
     coder_windows,
     family_config,
+    finish_study,
     sweep,
-    write_study,
 )
 
 PLACE = "place coder"
@@ -96,28 +96,19 @@ def _table(result: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    from threadpoolctl import threadpool_limits
-
-    from benchmarks.tokenizers.data import load_or_skip, study_parser
+    from benchmarks.tokenizers.data import study_parser, study_splits
 
     p = study_parser("positional", __doc__, "robosuite,puma,adroit_door,myodm_hand", "robosuite only, two steps")
     a = p.parse_args(argv)
     info, t0 = RunInfo.start(), time.perf_counter()
-    names = ["robosuite"] if a.quick else a.datasets.split(",")
     steps = QUICK_STEPS if a.quick else STEPS
     points: dict[str, dict[str, Any]] = {}
     matched: list[dict[str, Any]] = []
-    with threadpool_limits(1, "blas"):
-        for ds in names:
-            data = load_or_skip(ds, a.root)
-            if data is None:
-                continue
-            points[ds], rows = sweep(ds, data, steps, lambda d, st: coder_points(d, st, timing=st == DEFAULT_STEP))
-            matched += rows
-    name = "tokenizer_positional" + ("_quick" if a.quick else "")
-    result = {**info.metadata(), "seconds": round(time.perf_counter() - t0, 1), "quick": a.quick,
-              "default_step": DEFAULT_STEP, "points": points, "matched": matched}  # fmt: skip
-    return write_study(a.out, name, result, _table(result))
+    for ds, data in study_splits(a):
+        points[ds], rows = sweep(ds, data, steps, lambda d, st: coder_points(d, st, timing=st == DEFAULT_STEP))
+        matched += rows
+    fields = {"default_step": DEFAULT_STEP, "points": points, "matched": matched}
+    return finish_study(a, "tokenizer_positional", info, t0, fields, _table)
 
 
 if __name__ == "__main__":
