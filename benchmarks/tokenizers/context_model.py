@@ -10,7 +10,7 @@ meaning a policy learns, cannot. It is what a policy's own decoder models when i
 
     python -m benchmarks.tokenizers.context_model           # robosuite, PUMA at steps 0.02 and 0.06 (~20 min)
     python -m benchmarks.tokenizers.context_model --quick   # robosuite, one step, ten batches
-    python -m benchmarks.tokenizers.context_model --datasets adroit_door --max-windows 2000 --out DIR
+    python -m benchmarks.tokenizers.context_model --datasets puma --within-dof --out DIR   # attention within each DoF
 
 Writes ``tokenizer_context_model.{json,md}`` to ``--out``.
 """
@@ -37,21 +37,34 @@ BITS_PER_TOKEN = math.log2(2048)
 
 
 class StreamModel(nn.Module):
-    """A causal transformer over a fixed-length code stream ``[B, S]``: logits of each code given those before it."""
+    """A causal transformer over a fixed-length code stream ``[B, S]``: logits of each code given those before it,
+    or, with ``segments`` (``[S]`` ints, e.g. each code's DoF), given those before it in its own segment only."""
 
-    def __init__(self, alphabet: int, length: int, width: int = 96, layers: int = 2, heads: int = 4) -> None:
+    def __init__(self, alphabet: int, length: int, width: int = 96, layers: int = 2, heads: int = 4,
+                 segments: np.ndarray | None = None) -> None:  # fmt: skip
         super().__init__()
-        self.bos = alphabet  # the first code is predicted from a start symbol
+        self.bos = alphabet  # the first code (of the stream, or of each segment) is predicted from a start symbol
         self.embed = nn.Embedding(alphabet + 1, width)
         self.place = nn.Embedding(length, width)
         layer = nn.TransformerEncoderLayer(width, heads, 4 * width, dropout=0.1, batch_first=True, norm_first=True)
         self.blocks = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
         self.head = nn.Linear(width, alphabet)
-        self.register_buffer("mask", nn.Transformer.generate_square_subsequent_mask(length), persistent=False)
+        mask = nn.Transformer.generate_square_subsequent_mask(length)
+        starts = torch.zeros(length, dtype=torch.bool)
+        starts[0] = True
+        if segments is not None:
+            seg = torch.as_tensor(segments)
+            mask = mask.masked_fill(seg[:, None] != seg[None, :], float("-inf"))
+            starts[1:] = seg[1:] != seg[:-1]
+        self.causal = segments is None
+        self.register_buffer("mask", mask, persistent=False)
+        self.register_buffer("starts", starts, persistent=False)
 
     def forward(self, codes: torch.Tensor) -> torch.Tensor:
-        inputs = torch.cat([torch.full_like(codes[:, :1], self.bos), codes[:, :-1]], 1)
-        h = self.blocks(self.embed(inputs) + self.place.weight[None], mask=self.mask, is_causal=True)
+        # Each code's input is the code before it; a segment's first code gets the start symbol instead, so no
+        # code of another segment reaches it.
+        inputs = torch.cat([codes[:, :1], codes[:, :-1]], 1).masked_fill(self.starts, self.bos)
+        h = self.blocks(self.embed(inputs) + self.place.weight[None], mask=self.mask, is_causal=self.causal)
         return self.head(h)
 
 
@@ -66,12 +79,12 @@ def code_length_bits(model: StreamModel, codes: torch.Tensor) -> float:
 
 
 def fit_stream_model(train: np.ndarray, alphabet: int, epochs: int, max_batches: int | None = None,
-                     seed: int = 0) -> StreamModel:  # fmt: skip
+                     seed: int = 0, segments: np.ndarray | None = None) -> StreamModel:  # fmt: skip
     """AdamW with a one-cycle schedule over ``epochs`` passes of ``train`` ``[M, S]`` codes in ``[0, alphabet)`` (at
-    most ``max_batches`` batches)."""
+    most ``max_batches`` batches); ``segments``: :class:`StreamModel`'s."""
     torch.manual_seed(seed)
     x = torch.from_numpy(train)
-    model = StreamModel(alphabet, train.shape[1])
+    model = StreamModel(alphabet, train.shape[1], segments=segments)
     total = epochs * (len(x) // BATCH) if max_batches is None else max_batches
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=3e-3, total_steps=total)
@@ -88,9 +101,10 @@ def fit_stream_model(train: np.ndarray, alphabet: int, epochs: int, max_batches:
 
 
 def context_point(data: dict, step: float, epochs: int, max_batches: int | None = None,
-                  max_windows: int | None = None) -> dict[str, Any]:  # fmt: skip
+                  max_windows: int | None = None, within_dof: bool = False) -> dict[str, Any]:  # fmt: skip
     """At ``step``: the default family's held-out code length under the per-place models and the transformer, all
-    fitted on the same training windows (the first ``max_windows`` of :func:`coder_windows`'s random pick)."""
+    fitted on the same training windows (the first ``max_windows`` of :func:`coder_windows`'s random pick);
+    ``within_dof``: the transformer sees only the codes before it of its own DoF."""
     from benchmarks.tokenizers.positional import _ids_point
 
     emb = data["name"]
@@ -99,22 +113,26 @@ def context_point(data: dict, step: float, epochs: int, max_batches: int | None 
     test = tok.encode_codes(data["test_chunks"], emb, clip=True)
     # The alphabet spans both splits, as the per-place models' smoothing does: a code training never had costs what
     # the model leaves it.
+    dofs = {(g, j): i for i, (g, j) in enumerate(dict.fromkeys((g, j) for g, j, _ in tok._streams[emb].entries))}
+    segments = np.array([dofs[(g, j)] for g, j, _ in tok._streams[emb].entries]) if within_dof else None
+    label = "transformer within each DoF" if within_dof else "transformer over the stream"
     t0 = time.perf_counter()
-    model = fit_stream_model(train, int(max(train.max(), test.max())) + 1, epochs, max_batches)
+    model = fit_stream_model(train, int(max(train.max(), test.max())) + 1, epochs, max_batches, segments=segments)
     bits = {"memoryless per place": cross_entropy_bits(train, test, context=False),
             "per place, previous code": cross_entropy_bits(train, test, context=True),
-            "transformer over the stream": code_length_bits(model, torch.from_numpy(test)),
-            "transformer, on its training windows": code_length_bits(model, torch.from_numpy(train[:2048]))}  # fmt: skip
+            label: code_length_bits(model, torch.from_numpy(test)),
+            f"{label}, on its training windows": code_length_bits(model, torch.from_numpy(train[:2048]))}  # fmt: skip
     best_place = min(bits["memoryless per place"], bits["per place, previous code"])
     return {"step": step, "mae_norm": _ids_point(data, tok)["mae_norm"], "codes": train.shape[1],
             "train_windows": len(train), "fit_s": round(time.perf_counter() - t0, 1), "bits": bits,
-            "saved_bits_per_code": (best_place - bits["transformer over the stream"]) / train.shape[1]}  # fmt: skip
+            "saved_bits_per_code": (best_place - bits[label]) / train.shape[1]}  # fmt: skip
 
 
 def _table(result: dict[str, Any]) -> str:
+    models = next((list(p["bits"]) for points in result["points"].values() for p in points), [])
     out = ["Held-out code length of the default family's symbols (bits per chunk; tokens = bits / 11), per model:", "",
-           "| dataset | step | MAE | codes | memoryless per place | per place, previous code | transformer | "
-           "transformer on its training windows | saved per code vs per place |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+           "| dataset | step | MAE | codes | " + " | ".join(models) + " | saved per code vs per place |",
+           "|---|---|---|---|" + "---|" * (len(models) + 1)]  # fmt: skip
     for ds, points in result["points"].items():
         for p in points:
             b = p["bits"]
@@ -130,13 +148,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p = study_parser("context_model", __doc__, "robosuite,puma", "robosuite only, one step, 10 batches")
     p.add_argument("--max-windows", type=int, default=None, help="fit every model on at most this many training "
                    "windows (long streams: attention's cost grows with their square)")  # fmt: skip
+    p.add_argument("--within-dof", action="store_true", help="the transformer sees only its own DoF's codes (is the "
+                   "dependence within a DoF's components or across DoFs?)")  # fmt: skip
     a = p.parse_args(argv)
     info, t0 = RunInfo.start(), time.perf_counter()
     points: dict[str, list[dict[str, Any]]] = {}
     for ds, data in study_splits(a):
         points[ds] = []
         for step in (0.1,) if a.quick else STEPS:
-            points[ds].append(context_point(data, step, EPOCHS, 10 if a.quick else None, a.max_windows))
+            points[ds].append(context_point(data, step, EPOCHS, 10 if a.quick else None, a.max_windows,
+                                            a.within_dof))
             print(points[ds][-1], flush=True)
     fields = {"epochs": EPOCHS, "batch": BATCH, "points": points}
     return finish_study(a, "tokenizer_context_model", info, t0, fields, _table)

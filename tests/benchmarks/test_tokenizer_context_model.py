@@ -42,3 +42,19 @@ def test_quick_run_writes_its_table(quick_study) -> None:
     assert point["step"] == 0.1 and point["codes"] == 181 and 0.01 < point["mae_norm"] < 0.02
     assert all(0 < b < point["codes"] * 11 for b in point["bits"].values())
     assert point["bits"]["per place, previous code"] < point["bits"]["memoryless per place"]
+
+
+def test_within_segments_no_code_of_another_segment_reaches_a_prediction() -> None:
+    torch.manual_seed(0)
+    segments = np.repeat([0, 1, 2], 4)  # three DoFs of four codes
+    model = StreamModel(alphabet=7, length=12, width=16, layers=1, heads=2, segments=segments).eval()
+    codes = torch.randint(0, 7, (3, 12))
+    other = codes.clone()
+    other[:, 3] = (other[:, 3] + 1) % 7  # the last code of the first DoF
+    a, b = model(codes), model(other)
+    assert torch.equal(a[:, 4:], b[:, 4:])  # the second and third DoF never see it (nor through the input shift)
+    other = codes.clone()
+    other[:, 5] = (other[:, 5] + 1) % 7
+    a, b = model(codes), model(other)
+    assert torch.equal(a[:, :6], b[:, :6]) and torch.equal(a[:, 8:], b[:, 8:])
+    assert not torch.allclose(a[:, 6:8], b[:, 6:8])  # the rest of its own DoF does
