@@ -27,18 +27,18 @@ import torch.nn.functional as F
 from torch import nn
 
 from benchmarks.common import RunInfo
-from benchmarks.tokenizers.entropy_bound import cross_entropy_bits
+from benchmarks.tokenizers.entropy_bound import BITS_PER_TOKEN, cross_entropy_bits
 from benchmarks.tokenizers.levers import _fit, coder_windows, family_config, finish_study
 
 STEPS = (0.02, 0.06)
 EPOCHS = 4
 BATCH = 64
-BITS_PER_TOKEN = math.log2(2048)
 
 
 class StreamModel(nn.Module):
     """A causal transformer over a fixed-length code stream ``[B, S]``: logits of each code given those before it,
-    or, with ``segments`` (``[S]`` ints, e.g. each code's DoF), given those before it in its own segment only."""
+    or, with ``segments`` (``[S]`` ints, e.g. each code's DoF, each segment one contiguous run), given those before
+    it in its own segment only."""
 
     def __init__(self, alphabet: int, length: int, width: int = 96, layers: int = 2, heads: int = 4,
                  segments: np.ndarray | None = None) -> None:  # fmt: skip
@@ -111,12 +111,13 @@ def context_point(data: dict, step: float, epochs: int, max_batches: int | None 
     tok = _fit(data, family_config(step))
     train = tok.encode_codes(coder_windows(data)[:max_windows], emb, clip=True)
     test = tok.encode_codes(data["test_chunks"], emb, clip=True)
-    # The alphabet spans both splits, as the per-place models' smoothing does: a code training never had costs what
-    # the model leaves it.
-    dofs = {(g, j): i for i, (g, j) in enumerate(dict.fromkeys((g, j) for g, j, _ in tok._streams[emb].entries))}
-    segments = np.array([dofs[(g, j)] for g, j, _ in tok._streams[emb].entries]) if within_dof else None
+    # Each code's DoF (the stream is DoF-major: one contiguous run per DoF).
+    entries = tok._streams[emb].entries
+    segments = np.unique([f"{g}/{j}" for g, j, _ in entries], return_inverse=True)[1] if within_dof else None
     label = "transformer within each DoF" if within_dof else "transformer over the stream"
     t0 = time.perf_counter()
+    # The alphabet spans both splits, as the per-place models' smoothing does: a code training never had costs what
+    # the model leaves it.
     model = fit_stream_model(train, int(max(train.max(), test.max())) + 1, epochs, max_batches, segments=segments)
     bits = {"memoryless per place": cross_entropy_bits(train, test, context=False),
             "per place, previous code": cross_entropy_bits(train, test, context=True),

@@ -37,6 +37,8 @@ FAST_SCALES = (2, 3, 5, 10, 20, 50)
 KLT_POINTS = ((20, 0.3), (20, 0.17), (20, 0.1), (30, 0.06), (30, 0.035), (30, 0.02))
 KLT_SPACES = {"control": "OmniSAT KLT", "trajectory": "OmniSAT KLT-traj"}
 MATCHED_MAE = (3e-2, 2e-2, 1e-2, 5e-3)
+#: Bits one id of the 2048-word vocabulary carries at most: ideal tokens = bits / this.
+BITS_PER_TOKEN = float(np.log2(2048))
 
 
 def cross_entropy_bits(train: np.ndarray, test: np.ndarray, *, context: bool) -> float:

@@ -32,11 +32,10 @@ from typing import Any
 
 from benchmarks.common import RESULTS, RunInfo
 from benchmarks.tokenizers.data import DATASETS
-from benchmarks.tokenizers.entropy_bound import MATCHED_MAE, _at
+from benchmarks.tokenizers.entropy_bound import BITS_PER_TOKEN, MATCHED_MAE, _at
 from benchmarks.tokenizers.report import _on_front, at_mae_value, family
 
 TARGET = 1.5
-BITS_PER_TOKEN = math.log2(2048)
 #: The space-filling gain: what an ideal vector quantizer adds to uniform scalar rounding at high rate, bits per value.
 SPACE_FILLING_BITS = 0.5 * math.log2(math.pi * math.e / 6)
 IDEAL = ("ideal: memoryless per place", "ideal: per place, previous code")

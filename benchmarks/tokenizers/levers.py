@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from benchmarks.common import RunInfo, write_results
-from benchmarks.tokenizers.entropy_bound import MATCHED_MAE, _at, cross_entropy_bits
+from benchmarks.tokenizers.entropy_bound import BITS_PER_TOKEN, MATCHED_MAE, _at, cross_entropy_bits
 from omnisat_train.tokenizer.klt import ScalarKLT
 from omnisat_train.tokenizer.omnisat import OmniSATTokenizer
 
@@ -294,14 +294,13 @@ def coder_levers(data: dict) -> dict[str, dict[str, float]]:
     out["class alphabets"] = {"tokens": float(np.mean([len(i) for i in cbpe.encode(cte)]))}
     # What the class alphabets try to hand the coder, as ideal (entropy) tokens of a memoryless model over the codes:
     # one categorical per stream position, per (group, component class), and per group only.
-    log_v = np.log2(2048)
-    out["ideal: per position"] = {"tokens": cross_entropy_bits(tr_codes, te_codes, context=False) / log_v}
+    out["ideal: per position"] = {"tokens": cross_entropy_bits(tr_codes, te_codes, context=False) / BITS_PER_TOKEN}
     groups = np.array([g for g, _, _ in tok._streams[emb].entries])
     comp = np.array([lvl for _, _, lvl in tok._streams[emb].entries])
     klass = np.digitize(comp, [first for first, _ in CLASSES])
     pool = np.char.add(groups, klass.astype(str))
-    out["ideal: per group and class"] = {"tokens": pooled_bits(tr_codes, te_codes, pool) / log_v}
-    out["ideal: per group"] = {"tokens": pooled_bits(tr_codes, te_codes, groups) / log_v}
+    out["ideal: per group and class"] = {"tokens": pooled_bits(tr_codes, te_codes, pool) / BITS_PER_TOKEN}
+    out["ideal: per group"] = {"tokens": pooled_bits(tr_codes, te_codes, groups) / BITS_PER_TOKEN}
     return out
 
 

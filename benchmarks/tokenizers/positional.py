@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.common import RunInfo
-from benchmarks.tokenizers.entropy_bound import MATCHED_MAE, cross_entropy_bits
+from benchmarks.tokenizers.entropy_bound import BITS_PER_TOKEN, MATCHED_MAE, cross_entropy_bits
 from benchmarks.tokenizers.levers import (
     DEFAULT_STEP,
     QUICK_STEPS,
@@ -65,7 +65,7 @@ def coder_points(data: dict, step: float, timing: bool = False) -> dict[str, dic
     test = bpe_tok.encode_codes(data["test_chunks"], emb, clip=True)
     same_error = {"mae_norm": out["default family"]["mae_norm"]}
     for label, context in (("ideal: memoryless per place", False), ("ideal: per place, previous code", True)):
-        out[label] = {"tokens": cross_entropy_bits(train, test, context=context) / np.log2(2048), **same_error}
+        out[label] = {"tokens": cross_entropy_bits(train, test, context=context) / BITS_PER_TOKEN, **same_error}
     if timing:  # the benchmark's own throughput measurement (best of 3, the throughput batch)
         for label, tok in (("default family", bpe_tok), (PLACE, place_tok)):
             out[label].update(rates(data, tok, omnisat=True, clip=True))
