@@ -53,11 +53,6 @@ FINGERTIP_GOAL_TASKS = ("reach-v3", "reach-wall-v3")
 EXPERT_AIMS = ("hand", "fingertips")
 
 
-def _expert_class_name(task: str) -> str:
-    """``pick-place-v3`` -> ``SawyerPickPlaceV3Policy`` (Meta-World's naming)."""
-    return "Sawyer" + "".join(p.capitalize() for p in task.replace("-v3", "").split("-")) + "V3Policy"
-
-
 @dataclass
 class Observation:
     """What the policy sees at one step (and the raw observation the expert reads)."""
@@ -92,7 +87,12 @@ class MetaWorldTask:
         self.env._freeze_rand_vec = False
         self.env.seeded_rand_vec = True
         self.env.max_path_length = max(max_steps, self.env.max_path_length)
-        self.expert = getattr(policies, _expert_class_name(task))()
+        # Meta-World's own table: its class names do not follow the task names everywhere
+        # (peg-insert-side-v3 -> SawyerPegInsertionSideV3Policy).
+        expert = policies.ENV_POLICY_MAP.get(task)
+        if expert is None:
+            raise ValueError(f"Meta-World ships no scripted expert for {task!r}")
+        self.expert = expert()
         model = self.env.model
         model.vis.quality.offsamples = 0
         self.renderer = mujoco.Renderer(model, image_size, image_size)

@@ -43,6 +43,19 @@ def test_expert_solves_reach():
             assert ok and env.steps < 100
 
 
+def test_every_goal_observable_task_has_its_expert():
+    """Meta-World's expert class names do not always follow the task name (peg-insert-side-v3 is
+    SawyerPegInsertionSideV3Policy): the lookup goes through its own table, so no task fails to build."""
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+    from metaworld.policies import ENV_POLICY_MAP
+
+    tasks = {k.removesuffix("-goal-observable") for k in ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE}
+    assert len(tasks) == 50 and tasks <= set(ENV_POLICY_MAP)
+    with MetaWorldTask("peg-insert-side-v3", image_size=16) as env:
+        env.reset(0)
+        assert env.expert_action().shape == (4,)
+
+
 def test_fingertip_expert_puts_the_fingertips_not_the_hand_on_the_reach_goal():
     """Reach's success is measured at the fingertips, 4.5 cm below the observed hand: the shipped expert ends with
     them at the edge of the 5 cm radius, the fingertip-aimed one with them near the goal (the same layouts)."""
