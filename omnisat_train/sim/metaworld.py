@@ -42,6 +42,10 @@ INSTRUCTIONS = {
     "pick-place-v3": "pick up the puck and place it at the goal",
     "drawer-open-v3": "open the drawer",
     "button-press-topdown-v3": "press the button from the top",
+    # The harder set (docs/closed_loop.md, session 20): where a state MLP trained on 100 demonstrations fails most.
+    "box-close-v3": "put the lid on the box",
+    "basketball-v3": "put the ball in the hoop",
+    "shelf-place-v3": "place the puck on the shelf",
 }
 
 
