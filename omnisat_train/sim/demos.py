@@ -8,6 +8,10 @@ the LeRobot task string. Only successful episodes are kept (the report says how 
 action stays the expert's clean one, so the demonstrations show how to recover from small drifts a learned policy
 will make; 0 records the expert's own trajectory.
 
+``frames=False`` records no camera frames, for state-only runs: rendering and encoding the video are ~90% of the
+recording time (measured on box-close-v3, 22 expert runs of ~124 steps: 45 s with 64x64 frames, 4 s without). Such a dataset has no
+image feature, and a run that asks for images refuses it (``omnisat_train.sim.pipeline``).
+
 ``tail_steps``: the expert keeps acting for that many steps after the task first succeeds, and those steps are
 recorded too. A training sample needs the whole action chunk after its keyframe, so without a tail no sample
 starts in the last chunk before success: the final approach is never trained, and a policy stalls just short of
@@ -41,7 +45,7 @@ class DemoEpisode:
     instruction: str
     seed: int
     images: np.ndarray
-    """``[T, H, W, 3]`` uint8."""
+    """``[T, H, W, 3]`` uint8 (``[T, 0, 0, 3]`` when recorded without frames)."""
     state: np.ndarray
     """``[T, S]`` float32."""
     actions: np.ndarray
@@ -56,14 +60,14 @@ class DemoReport:
     seconds: float = 0.0
 
 
-def rollout_expert(task: MetaWorldTask, seed: int, *, action_noise: float = 0.0,
-                   tail_steps: int = 0) -> tuple[DemoEpisode, bool]:  # fmt: skip
+def rollout_expert(task: MetaWorldTask, seed: int, *, action_noise: float = 0.0, tail_steps: int = 0,
+                   frames: bool = True) -> tuple[DemoEpisode, bool]:  # fmt: skip
     """One expert episode on layout ``seed``, until the first success plus ``tail_steps`` more steps (or until
-    ``max_steps`` without success); ``(episode, success)``."""
+    ``max_steps`` without success); ``(episode, success)``. ``frames=False`` renders nothing."""
     if tail_steps < 0:
         raise ValueError(f"tail_steps must be >= 0, got {tail_steps}")
     rng = np.random.default_rng(seed)
-    obs = task.reset(seed)
+    obs = task.reset(seed, render=frames)
     images, states, actions = [], [], []
     ok, after = False, 0
     while True:
@@ -72,7 +76,7 @@ def rollout_expert(task: MetaWorldTask, seed: int, *, action_noise: float = 0.0,
         states.append(obs.state)
         actions.append(np.clip(a, -1.0, 1.0))
         executed = a + rng.normal(0.0, action_noise, size=ACTION_DIM) if action_noise else a
-        obs, success, done = task.step(np.clip(executed, -1.0, 1.0))
+        obs, success, done = task.step(np.clip(executed, -1.0, 1.0), render=frames)
         ok = ok or success
         if ok:  # past the first success `done` is always true: the tail counts its own steps
             if after == tail_steps:
@@ -85,8 +89,8 @@ def rollout_expert(task: MetaWorldTask, seed: int, *, action_noise: float = 0.0,
     return ep, ok
 
 
-def _record_task(writer: Any, name: str, episodes: int, bar: Any, *, view: str, seed_base: int, image_size: int,
-                 camera: str, max_steps: int, action_noise: float, tail_steps: int,
+def _record_task(writer: Any, name: str, episodes: int, bar: Any, *, view: str | None, seed_base: int,
+                 image_size: int, camera: str, max_steps: int, action_noise: float, tail_steps: int,
                  expert_aim: str) -> dict[str, Any]:  # fmt: skip
     kept, dropped, steps, t0 = 0, 0, [], time.perf_counter()
     with MetaWorldTask(name, image_size=image_size, camera=camera, max_steps=max_steps,
@@ -95,12 +99,14 @@ def _record_task(writer: Any, name: str, episodes: int, bar: Any, *, view: str, 
         while kept < episodes:
             if dropped > episodes:
                 raise RuntimeError(f"{name}: the expert failed {dropped} of {kept + dropped} episodes")
-            ep, ok = rollout_expert(task, seed, action_noise=action_noise, tail_steps=tail_steps)
+            ep, ok = rollout_expert(task, seed, action_noise=action_noise, tail_steps=tail_steps,
+                                    frames=view is not None)  # fmt: skip
             seed += 1
             if not ok:
                 dropped += 1
                 continue
-            writer.add_episode({view: ep.images, STATE_KEY: ep.state, "action": ep.actions}, task=ep.instruction)
+            data = {STATE_KEY: ep.state, "action": ep.actions} | ({view: ep.images} if view is not None else {})
+            writer.add_episode(data, task=ep.instruction)
             kept += 1
             steps.append(len(ep.actions))
             bar.update(1)
@@ -120,20 +126,23 @@ def record_demos(
     action_noise: float = 0.0,
     tail_steps: int = 16,
     expert_aim: str = "fingertips",
+    frames: bool = True,
     progress: bool = True,
 ) -> DemoReport:
     """Record ``episodes_per_task`` successful expert episodes of each task into a LeRobot dataset at
     ``out_dir`` (written atomically: the folder appears complete or not at all), each with ``tail_steps`` steps
     after its first success (keep it at least the training chunk length: see the module docstring); ``expert_aim``
-    is where the experts steer (:data:`omnisat_train.sim.metaworld.EXPERT_AIMS`)."""
+    is where the experts steer (:data:`omnisat_train.sim.metaworld.EXPERT_AIMS`); ``frames=False`` records the
+    state and actions only (the module docstring has the cost)."""
     from omnisat_train.episodes.lerobot_write import LeRobotWriter
 
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
     t0 = time.perf_counter()
-    view = CAMERA_KEY.format(camera)
+    view = CAMERA_KEY.format(camera) if frames else None
+    video = {"dtype": "video", "shape": [image_size, image_size, 3], "names": ["height", "width", "channels"]}
     features = {
-        view: {"dtype": "video", "shape": [image_size, image_size, 3], "names": ["height", "width", "channels"]},
+        **({view: video} if view is not None else {}),
         STATE_KEY: {"dtype": "float32", "shape": [len(STATE_DIMS)], "names": None},
         "action": {"dtype": "float32", "shape": [ACTION_DIM], "names": ["dx", "dy", "dz", "gripper"]},
     }
@@ -151,5 +160,5 @@ def record_demos(
     report.seconds = round(time.perf_counter() - t0, 2)
     atomic_write_json(Path(out_dir) / "meta" / "omnisat_demos.json", {
         **asdict(report), "action_noise": action_noise, "tail_steps": tail_steps, "expert_aim": expert_aim, "seed_base": seed_base,
-        "camera": camera, "image_size": image_size})  # fmt: skip
+        "frames": frames, "camera": camera, "image_size": image_size})  # fmt: skip
     return report

@@ -116,13 +116,13 @@ class MetaWorldTask:
         self._raw = raw
         return Observation(image=image, state=raw[list(STATE_DIMS)].astype(np.float32), raw=raw)
 
-    def reset(self, seed: int) -> Observation:
-        """Layout ``seed`` of this task (the same in every process)."""
+    def reset(self, seed: int, *, render: bool = True) -> Observation:
+        """Layout ``seed`` of this task (the same in every process); ``render=False``: no image, as in :meth:`step`."""
         self.env.seed(int(seed))
         raw, _ = self.env.reset()
         self.steps = 0
         self.goal_distance = float("nan")
-        return self._observe(raw)
+        return self._observe(raw, render)
 
     def step(self, action: np.ndarray, *, render: bool = True) -> tuple[Observation, bool, bool]:
         """``(observation, success, done)``; ``done`` when the task succeeded or ``max_steps`` ran out.

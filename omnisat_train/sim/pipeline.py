@@ -4,7 +4,7 @@
 is written atomically, so a killed build resumes at the part it was in)::
 
     out_dir/
-        demos/                      LeRobot v3.0 dataset of expert episodes (frames, state, actions, instructions)
+        demos/                      LeRobot v3.0 dataset of expert episodes (frames unless state-only, state, actions, instructions)
         vqvae/                      Emu3 VQ-VAE fitted on the demo frames (+ vq_fit_report.json)
         text_tokenizer/             byte-level BPE on the instructions + Emu3 specials + visual (+ state) tokens
         tokenizers/<name>/          one action tokenizer per name (OmniSAT, FAST, BEAST, binning, ...)
@@ -146,6 +146,9 @@ def _check_demos(demos: Path, cfg: SimDataConfig) -> None:
            "camera": rec["camera"]}  # fmt: skip
     if got != want:
         raise ValueError(f"{demos}: recorded with {got}, this run asks for {want}; use another work folder")
+    if cfg.use_images and not rec.get("frames", True):  # frames serve state-only runs too, not the other way round
+        raise ValueError(f"{demos}: recorded without camera frames (a state-only run), this run asks for images; "
+                         "use another work folder")  # fmt: skip
 
 
 def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = "omnisat",
@@ -168,7 +171,7 @@ def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = 
     if not (demos / "meta" / "info.json").is_file():
         record_demos(cfg.tasks, cfg.episodes_per_task, demos, image_size=cfg.image_size, camera=cfg.camera,
                      action_noise=cfg.action_noise, tail_steps=cfg.demo_tail_steps, expert_aim=cfg.expert_aim,
-                     progress=progress)  # fmt: skip
+                     frames=cfg.use_images, progress=progress)  # fmt: skip
     _check_demos(demos, cfg)
     spec = embodiment_spec(demos, cfg)
     episodes = [e for e in read_spec_episodes(spec) if isinstance(e, Episode)]

@@ -91,6 +91,23 @@ def test_cli_records_demos_as_a_lerobot_dataset(tmp_path, capsys):
     assert cli(["sim", "demos", "--tasks", "reach-v9", "--episodes", "1", "--out", str(tmp_path / "x")]) == 2
 
 
+
+def test_state_only_demos_record_no_frames_and_an_image_run_refuses_them(tmp_path):
+    from omnisat_train.episodes.lerobot import read_lerobot
+    from omnisat_train.sim.demos import record_demos
+    from omnisat_train.sim.pipeline import SimDataConfig, _check_demos, _layout
+
+    out = tmp_path / "demos"
+    record_demos(["reach-v3"], 1, out, frames=False, progress=False)
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert "observation.images.corner" not in info["features"] and not list(out.rglob("*.mp4"))
+    (ep,) = read_lerobot(out, embodiment="metaworld", layout=_layout(), state_keys=["observation.state"])
+    assert ep.frames is None and ep.state.shape == (len(ep), 10) and len(ep) > 16
+    state_only = SimDataConfig(tasks=("reach-v3",), episodes_per_task=1, use_images=False)
+    _check_demos(out, state_only)  # what they were recorded for
+    with pytest.raises(ValueError, match="without camera frames"):
+        _check_demos(out, SimDataConfig(tasks=("reach-v3",), episodes_per_task=1))
+
 def test_error_tails_show_what_a_mean_hides():
     import numpy as np
 
