@@ -26,6 +26,8 @@ def add_parser(sub: Any) -> None:
     actions = p.add_subparsers(dest="sim_action", required=True)
     d = actions.add_parser("demos", help="record expert demonstrations as a LeRobot dataset")
     d.add_argument("--out", type=Path, required=True, help="dataset folder to create")
+    d.add_argument("--no-frames", action="store_true",
+                   help="record the state and actions only (for state-only runs: ~10x faster, no video)")
     d.set_defaults(func=demos)
     b = actions.add_parser("build", help="demos -> fitted VQ model -> action tokenizer -> shards")
     b.add_argument("--out", type=Path, default=Path("runs/metaworld"), help="work folder (reused: steps cached)")
@@ -56,7 +58,8 @@ def demos(args: argparse.Namespace) -> int:
     from omnisat_train.sim.demos import record_demos
 
     report = record_demos(args.tasks.split(","), args.episodes, args.out, action_noise=args.action_noise,
-                          tail_steps=args.tail_steps, expert_aim=args.expert_aim)  # fmt: skip
+                          tail_steps=args.tail_steps, expert_aim=args.expert_aim,
+                          frames=not args.no_frames)  # fmt: skip
     for task, r in report.tasks.items():
         print(f"  {task}: {r['kept']} episodes ({r['dropped']} failed expert runs dropped), {r['mean_steps']:.0f} steps")
     print(f"wrote {args.out} (LeRobot v3.0, {report.seconds:.0f} s)")

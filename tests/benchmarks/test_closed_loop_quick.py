@@ -93,12 +93,15 @@ def test_cli_records_demos_as_a_lerobot_dataset(tmp_path, capsys):
 
 
 def test_state_only_demos_record_no_frames_and_an_image_run_refuses_them(tmp_path):
+    from omnisat_train.cli import main as cli
     from omnisat_train.episodes.lerobot import read_lerobot
     from omnisat_train.sim.demos import record_demos
     from omnisat_train.sim.pipeline import SimDataConfig, _check_demos, _layout
 
     out = tmp_path / "demos"
     record_demos(["reach-v3"], 1, out, frames=False, progress=False)
+    assert cli(["sim", "demos", "--tasks", "reach-v3", "--episodes", "1", "--no-frames", "--out", str(tmp_path / "c")]) == 0
+    assert not json.loads((tmp_path / "c" / "meta" / "omnisat_demos.json").read_text())["frames"]
     info = json.loads((out / "meta" / "info.json").read_text())
     assert "observation.images.corner" not in info["features"] and not list(out.rglob("*.mp4"))
     (ep,) = read_lerobot(out, embodiment="metaworld", layout=_layout(), state_keys=["observation.state"])
