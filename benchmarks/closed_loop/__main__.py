@@ -53,6 +53,8 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--expert-aim", default=SimDataConfig.expert_aim, choices=EXPERT_AIMS,
                    help="where the experts steer on reach: the hand (Meta-World's experts) or the fingertips, "
                         "where success is measured")
+    p.add_argument("--demo-workers", type=int, default=None,
+                   help="processes recording the demonstrations (default: the CPUs, at most 8; 1 with --quick)")
     p.add_argument("--recipe", default="metaworld_cpu", help="training recipe (metaworld_gpu on one GPU)")
     p.add_argument("--device", default="cpu", help="where the closed-loop policy runs (cuda with metaworld_gpu)")
     p.add_argument("--no-bc", action="store_true", help="skip the MLP behaviour-cloning baseline")
@@ -229,7 +231,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from omnisat_train.data.spec_episodes import read_spec_episodes
     from omnisat_train.episodes.episode import Episode
     from omnisat_train.sim.closed_loop import ClosedLoopConfig, EnvPool, evaluate_closed_loop
-    from omnisat_train.sim.demos import CAMERA_KEY, EMBODIMENT
+    from omnisat_train.sim.demos import CAMERA_KEY, EMBODIMENT, default_workers
     from omnisat_train.sim.pipeline import build_sim_data, embodiment_spec
     from omnisat_train.training.registry import get_config
 
@@ -250,6 +252,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     loop_cfg = ClosedLoopConfig(tasks=tuple(tasks), episodes=a.eval_episodes, execute_steps=a.execute_steps,
                                 max_steps=40 if a.quick else ClosedLoopConfig.max_steps,
                                 videos_per_task=1 if a.quick else 2)  # fmt: skip
+    if a.demo_workers is None:  # a few quick demos are faster in-process than spawning workers
+        a.demo_workers = 1 if a.quick else default_workers()
     name = a.name or ("closed_loop_quick" if a.quick else "closed_loop")
     videos = out / f"{name}_videos"
     cells, t0 = [], time.perf_counter()
@@ -258,7 +262,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     with threadpool_limits(1, "blas"):  # numpy's BLAS threads fight torch's on small machines
         seeds = [int(s) for s in a.seeds.split(",")]
         for tok in a.tokenizers.split(","):
-            artifacts = build_sim_data(work, data_cfg, tokenizer=tok, progress=not a.quick)
+            artifacts = build_sim_data(work, data_cfg, tokenizer=tok, demo_workers=a.demo_workers, progress=not a.quick)
             for seed in seeds:
                 # A finished cell is reused: the work folder fixes the data, the key everything else.
                 key = _cell_key(tok, seed, a, data_cfg, loop_cfg)

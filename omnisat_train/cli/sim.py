@@ -43,6 +43,8 @@ def add_parser(sub: Any) -> None:
         q.add_argument("--action-noise", type=float, default=0.0, help="DART noise on the executed expert action")
         q.add_argument("--tail-steps", type=int, default=16,
                        help="expert steps recorded after each success (at least the 16-step training chunk)")
+        q.add_argument("--workers", type=int, default=None,
+                       help="processes recording the demonstrations (default: the CPUs, at most 8; same data for any)")
         q.add_argument("--expert-aim", default=SimDataConfig.expert_aim, choices=EXPERT_AIMS,
                        help="where the experts steer on reach: the hand (Meta-World's experts) or the fingertips, "
                        "where success is measured")  # fmt: skip
@@ -55,11 +57,11 @@ def _need_sim() -> None:
 
 def demos(args: argparse.Namespace) -> int:
     _need_sim()
-    from omnisat_train.sim.demos import record_demos
+    from omnisat_train.sim.demos import default_workers, record_demos
 
     report = record_demos(args.tasks.split(","), args.episodes, args.out, action_noise=args.action_noise,
                           tail_steps=args.tail_steps, expert_aim=args.expert_aim,
-                          frames=not args.no_frames)  # fmt: skip
+                          frames=not args.no_frames, workers=args.workers or default_workers())  # fmt: skip
     for task, r in report.tasks.items():
         print(f"  {task}: {r['kept']} episodes ({r['dropped']} failed expert runs dropped), {r['mean_steps']:.0f} steps")
     print(f"wrote {args.out} (LeRobot v3.0, {report.seconds:.0f} s)")
@@ -69,13 +71,14 @@ def demos(args: argparse.Namespace) -> int:
 
 def build(args: argparse.Namespace) -> int:
     _need_sim()
+    from omnisat_train.sim.demos import default_workers
     from omnisat_train.sim.pipeline import build_sim_data
 
     cfg = SimDataConfig(tasks=tuple(args.tasks.split(",")), episodes_per_task=args.episodes,
                         action_noise=args.action_noise, use_images=not args.no_images, state_bins=args.state_bins,
                         state_tokens=not args.state_digits, tail_steps=args.tail_steps,
                         expert_aim=args.expert_aim)  # fmt: skip
-    a = build_sim_data(args.out, cfg, tokenizer=args.tokenizer)
+    a = build_sim_data(args.out, cfg, tokenizer=args.tokenizer, demo_workers=args.workers or default_workers())
     print(f"wrote {a.shard_dir} ({a.info['episodes']} episodes, {a.info['steps']} steps)")
     cmd = ["accelerate", "launch", "recipes/emu3_finetune.py", "--config", "metaworld_cpu",
            "--data.shard_dir", str(a.shard_dir), "--data.mixture", str(a.mixture),

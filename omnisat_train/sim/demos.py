@@ -21,8 +21,14 @@ without a tail, 1.00 with a 16-step one, `docs/closed_loop.md`). Set it to at le
 
 from __future__ import annotations
 
+import itertools
+import multiprocessing
+import os
 import time
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import closing
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,7 +37,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from omnisat_train.atomic import atomic_write_json
-from omnisat_train.sim.metaworld import ACTION_DIM, FPS, STATE_DIMS, MetaWorldTask
+from omnisat_train.sim.metaworld import ACTION_DIM, EXPERT_AIMS, FPS, STATE_DIMS, MetaWorldTask, check_task
 
 CAMERA_KEY = "observation.images.{}"
 STATE_KEY = "observation.state"
@@ -89,27 +95,73 @@ def rollout_expert(task: MetaWorldTask, seed: int, *, action_noise: float = 0.0,
     return ep, ok
 
 
+def default_workers() -> int:
+    """Processes for recording demonstrations: the CPUs this process may use, at most 8."""
+    return max(1, min(len(os.sched_getaffinity(0)), 8))
+
+
+_worker_task: MetaWorldTask | None = None
+"""The environment of a recording worker process (:func:`_expert_runs`)."""
+
+
+def _init_worker(task_kwargs: dict[str, Any]) -> None:
+    global _worker_task
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)  # a worker's numpy work is tiny; BLAS threads would only fight the other workers
+    _worker_task = MetaWorldTask(**task_kwargs)
+
+
+def _rollout_in_worker(seed: int, rollout: dict[str, Any]) -> tuple[DemoEpisode, bool]:
+    assert _worker_task is not None
+    return rollout_expert(_worker_task, seed, **rollout)
+
+
+def _expert_runs(task_kwargs: dict[str, Any], seed_base: int, workers: int,
+                 rollout: dict[str, Any]) -> Iterator[tuple[DemoEpisode, bool]]:  # fmt: skip
+    """Expert episodes on layouts ``seed_base``, ``seed_base + 1``, ... in that order, for as long as the caller
+    reads. With ``workers > 1`` they are rolled out in that many processes, a few seeds ahead of the reader; an
+    episode depends on its seed only, so the output is the same as with one process (a test checks it)."""
+    if workers <= 1:
+        with MetaWorldTask(**task_kwargs) as task:
+            for seed in itertools.count(seed_base):
+                yield rollout_expert(task, seed, **rollout)
+        return
+    # spawn, not fork: a forked child would inherit the parent's MuJoCo / EGL state.
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
+                               initargs=(task_kwargs,))  # fmt: skip
+    try:
+        seeds = itertools.count(seed_base)
+        ahead = deque(pool.submit(_rollout_in_worker, next(seeds), rollout) for _ in range(2 * workers))
+        while True:
+            result = ahead.popleft().result()
+            ahead.append(pool.submit(_rollout_in_worker, next(seeds), rollout))
+            yield result
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _record_task(writer: Any, name: str, episodes: int, bar: Any, *, view: str | None, seed_base: int,
                  image_size: int, camera: str, max_steps: int, action_noise: float, tail_steps: int,
-                 expert_aim: str) -> dict[str, Any]:  # fmt: skip
+                 expert_aim: str, workers: int) -> dict[str, Any]:  # fmt: skip
     kept, dropped, steps, t0 = 0, 0, [], time.perf_counter()
-    with MetaWorldTask(name, image_size=image_size, camera=camera, max_steps=max_steps,
-                       expert_aim=expert_aim) as task:  # fmt: skip
-        seed = seed_base
-        while kept < episodes:
-            if dropped > episodes:
-                raise RuntimeError(f"{name}: the expert failed {dropped} of {kept + dropped} episodes")
-            ep, ok = rollout_expert(task, seed, action_noise=action_noise, tail_steps=tail_steps,
-                                    frames=view is not None)  # fmt: skip
-            seed += 1
+    task_kwargs = {"task": name, "image_size": image_size, "camera": camera, "max_steps": max_steps,
+                   "expert_aim": expert_aim}  # fmt: skip
+    rollout = {"action_noise": action_noise, "tail_steps": tail_steps, "frames": view is not None}
+    with closing(_expert_runs(task_kwargs, seed_base, workers, rollout)) as runs:
+        for ep, ok in runs:
             if not ok:
                 dropped += 1
+                if dropped > episodes:
+                    raise RuntimeError(f"{name}: the expert failed {dropped} of {kept + dropped} episodes")
                 continue
             data = {STATE_KEY: ep.state, "action": ep.actions} | ({view: ep.images} if view is not None else {})
             writer.add_episode(data, task=ep.instruction)
             kept += 1
             steps.append(len(ep.actions))
             bar.update(1)
+            if kept == episodes:
+                break
     return {"kept": kept, "dropped": dropped, "mean_steps": float(np.mean(steps)),
             "seconds": round(time.perf_counter() - t0, 2)}  # fmt: skip
 
@@ -127,17 +179,25 @@ def record_demos(
     tail_steps: int = 16,
     expert_aim: str = "fingertips",
     frames: bool = True,
+    workers: int = 1,
     progress: bool = True,
 ) -> DemoReport:
     """Record ``episodes_per_task`` successful expert episodes of each task into a LeRobot dataset at
     ``out_dir`` (written atomically: the folder appears complete or not at all), each with ``tail_steps`` steps
     after its first success (keep it at least the training chunk length: see the module docstring); ``expert_aim``
     is where the experts steer (:data:`omnisat_train.sim.metaworld.EXPERT_AIMS`); ``frames=False`` records the
-    state and actions only (the module docstring has the cost)."""
+    state and actions only (the module docstring has the cost). ``workers`` processes roll the experts out (the
+    dataset is the same for any number: each episode depends on its seed only)."""
     from omnisat_train.episodes.lerobot_write import LeRobotWriter
 
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if expert_aim not in EXPERT_AIMS:
+        raise ValueError(f"expert_aim must be one of {EXPERT_AIMS}, got {expert_aim!r}")
+    for name in tasks:  # here, not in a worker process, and before any task is recorded
+        check_task(name)
     t0 = time.perf_counter()
     view = CAMERA_KEY.format(camera) if frames else None
     video = {"dtype": "video", "shape": [image_size, image_size, 3], "names": ["height", "width", "channels"]}
@@ -155,10 +215,10 @@ def record_demos(
             report.tasks[name] = _record_task(writer, name, episodes_per_task, bar, view=view, seed_base=seed_base,
                                               image_size=image_size, camera=camera, max_steps=max_steps,
                                               action_noise=action_noise, tail_steps=tail_steps,
-                                              expert_aim=expert_aim)  # fmt: skip
+                                              expert_aim=expert_aim, workers=workers)  # fmt: skip
     bar.close()
     report.seconds = round(time.perf_counter() - t0, 2)
     atomic_write_json(Path(out_dir) / "meta" / "omnisat_demos.json", {
         **asdict(report), "action_noise": action_noise, "tail_steps": tail_steps, "expert_aim": expert_aim, "seed_base": seed_base,
-        "frames": frames, "camera": camera, "image_size": image_size})  # fmt: skip
+        "frames": frames, "workers": workers, "camera": camera, "image_size": image_size})  # fmt: skip
     return report

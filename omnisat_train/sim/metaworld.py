@@ -57,6 +57,15 @@ FINGERTIP_GOAL_TASKS = ("reach-v3", "reach-wall-v3")
 EXPERT_AIMS = ("hand", "fingertips")
 
 
+def check_task(task: str) -> None:
+    """Raise a ``ValueError`` naming the known tasks unless ``task`` is a Meta-World v3 task."""
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE as envs
+
+    if f"{task}-goal-observable" not in envs:
+        known = sorted(k.removesuffix("-goal-observable") for k in envs)
+        raise ValueError(f"unknown Meta-World task {task!r} (known: {', '.join(known)})")
+
+
 @dataclass
 class Observation:
     """What the policy sees at one step (and the raw observation the expert reads)."""
@@ -78,10 +87,8 @@ class MetaWorldTask:
         import mujoco
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE as envs
 
+        check_task(task)
         key = f"{task}-goal-observable"
-        if key not in envs:
-            known = sorted(k.removesuffix("-goal-observable") for k in envs)
-            raise ValueError(f"unknown Meta-World task {task!r} (known: {', '.join(known)})")
         if expert_aim not in EXPERT_AIMS:
             raise ValueError(f"expert_aim must be one of {EXPERT_AIMS}, got {expert_aim!r}")
         self.task, self.camera, self.max_steps, self.image_size = task, camera, max_steps, image_size

@@ -151,9 +151,10 @@ def _check_demos(demos: Path, cfg: SimDataConfig) -> None:
                          "use another work folder")  # fmt: skip
 
 
-def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = "omnisat",
+def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = "omnisat", demo_workers: int = 1,
                    progress: bool = True) -> SimArtifacts:  # fmt: skip
-    """Build (or reuse) everything a Meta-World training run needs with action tokenizer ``tokenizer``."""
+    """Build (or reuse) everything a Meta-World training run needs with action tokenizer ``tokenizer``;
+    ``demo_workers`` processes record the demonstrations (the data is the same for any number)."""
     from transformers import PreTrainedTokenizerFast
 
     from omnisat_train.core.state import add_state_tokens, state_token_count
@@ -171,7 +172,7 @@ def build_sim_data(out_dir: str | Path, cfg: SimDataConfig, *, tokenizer: str = 
     if not (demos / "meta" / "info.json").is_file():
         record_demos(cfg.tasks, cfg.episodes_per_task, demos, image_size=cfg.image_size, camera=cfg.camera,
                      action_noise=cfg.action_noise, tail_steps=cfg.demo_tail_steps, expert_aim=cfg.expert_aim,
-                     frames=cfg.use_images, progress=progress)  # fmt: skip
+                     frames=cfg.use_images, workers=demo_workers, progress=progress)  # fmt: skip
     _check_demos(demos, cfg)
     spec = embodiment_spec(demos, cfg)
     episodes = [e for e in read_spec_episodes(spec) if isinstance(e, Episode)]

@@ -111,6 +111,30 @@ def test_state_only_demos_record_no_frames_and_an_image_run_refuses_them(tmp_pat
     with pytest.raises(ValueError, match="without camera frames"):
         _check_demos(out, SimDataConfig(tasks=("reach-v3",), episodes_per_task=1))
 
+
+def test_demos_recorded_by_two_workers_are_the_ones_one_process_records(tmp_path):
+    import numpy as np
+
+    from omnisat_train.episodes.lerobot import read_lerobot
+    from omnisat_train.sim.demos import record_demos
+    from omnisat_train.sim.pipeline import _layout
+
+    read = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        report = record_demos(["reach-v3", "push-v3"], 3, out, image_size=16, workers=workers, progress=False)
+        assert [t["kept"] for t in report.tasks.values()] == [3, 3]
+        read[workers] = read_lerobot(out, embodiment="metaworld", layout=_layout(),
+                                     image_keys=["observation.images.corner"], state_keys=["observation.state"])  # fmt: skip
+    assert len(read[1]) == len(read[2]) == 6
+    for a, b in zip(read[1], read[2]):  # the same layouts in the same order, frame for frame
+        assert a.instruction == b.instruction
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.state, b.state)
+        np.testing.assert_array_equal(a.frames, b.frames)
+    with pytest.raises(ValueError, match="workers"):
+        record_demos(["reach-v3"], 1, tmp_path / "x", workers=0)
+
 def test_error_tails_show_what_a_mean_hides():
     import numpy as np
 
