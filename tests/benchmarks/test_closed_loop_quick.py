@@ -135,6 +135,18 @@ def test_demos_recorded_by_two_workers_are_the_ones_one_process_records(tmp_path
     with pytest.raises(ValueError, match="workers"):
         record_demos(["reach-v3"], 1, tmp_path / "x", workers=0)
 
+
+def test_headroom_screen_writes_expert_and_mlp_success_per_task(tmp_path):
+    from benchmarks.closed_loop.headroom import main as headroom
+
+    result = headroom(["--tasks", "reach-v3,push-v3", "--demos", "3", "--episodes", "2", "--out", str(tmp_path)])
+    assert [r["task"] for r in result["rows"]] == ["reach-v3", "push-v3"]
+    for r in result["rows"]:
+        assert 0.0 < r["expert_success"] <= 1.0 and r["expert_steps"] > 16 and 0.0 <= r["mlp_success"] <= 1.0
+    md = (tmp_path / "closed_loop_headroom.md").read_text()
+    assert "3 expert demonstrations per task" in md and "| reach-v3 |" in md
+    assert json.loads((tmp_path / "closed_loop_headroom.json").read_text())["demos"] == 3
+
 def test_error_tails_show_what_a_mean_hides():
     import numpy as np
 
