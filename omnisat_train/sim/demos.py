@@ -8,9 +8,9 @@ the LeRobot task string. Only successful episodes are kept (the report says how 
 action stays the expert's clean one, so the demonstrations show how to recover from small drifts a learned policy
 will make; 0 records the expert's own trajectory.
 
-``frames=False`` records no camera frames, for state-only runs: rendering and encoding the video are ~90% of the
-recording time (measured on box-close-v3, 22 expert runs of ~124 steps: 45 s with 64x64 frames, 4 s without). Such a dataset has no
-image feature, and a run that asks for images refuses it (``omnisat_train.sim.pipeline``).
+``frames=False`` records no camera frames, for state-only runs. Rendering and encoding the video are ~90% of the
+recording time: on box-close-v3, 22 expert runs of ~124 steps took 45 s with 64x64 frames and 4 s without. Such a
+dataset has no image feature, and a run that asks for images refuses it (``omnisat_train.sim.pipeline``).
 
 ``tail_steps``: the expert keeps acting for that many steps after the task first succeeds, and those steps are
 recorded too. A training sample needs the whole action chunk after its keyframe, so without a tail no sample
