@@ -187,7 +187,9 @@ def record_demos(
     after its first success (keep it at least the training chunk length: see the module docstring); ``expert_aim``
     is where the experts steer (:data:`omnisat_train.sim.metaworld.EXPERT_AIMS`); ``frames=False`` records the
     state and actions only (the module docstring has the cost). ``workers`` processes roll the experts out (the
-    dataset is the same for any number: each episode depends on its seed only)."""
+    dataset is the same for any number: each episode depends on its seed only; on 2 cores 40 push-v3 demos with frames
+    took 44 s in one process and 27 s with 2). The workers are spawned, and spawned processes re-import the main
+    module: from a script of your own, call this under ``if __name__ == "__main__":`` (the CLI and benchmarks do)."""
     from omnisat_train.episodes.lerobot_write import LeRobotWriter
 
     if episodes_per_task < 1:
